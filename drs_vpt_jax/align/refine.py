@@ -1,0 +1,112 @@
+"""Coarse-to-fine direct image-scan alignment (paper: "Unrolled Direct Image-Scan Alignment").
+
+The pose of the scan in camera 0, T_cam_scan, starts at the network's prediction
+(R(Q^P), s * t~^P) and is refined by `AlignConfig.num_iters` Gauss-Newton iterations per
+pyramid level, coarsest level first. Levels are full-image feature maps of any resolution;
+each gets its own intrinsics by scaling K with the map/image size ratio. Between levels the
+pose is passed on under stop_gradient (PixLoc), so each level's loss trains that level.
+
+Choices the paper leaves open, made here (PixLoc's defaults):
+  - features are L2-normalised per point and per pixel before aligning (`normalize_features`),
+    so the Cauchy scale 0.1 is meaningful;
+  - damping is Marquardt-style per parameter, fixed or learned (`solver.damping_from_logit`);
+  - a border of 2 pixels at every level keeps the bilinear taps inside the map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align.gauss_newton import LevelTrace, gauss_newton
+from drs_vpt_jax.align.residuals import pack_image_map
+from drs_vpt_jax.align.robust import RobustKernel
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
+  """Static settings of the refinement (hashable: safe as a jit static argument)."""
+  num_iters: int = 5  # Gauss-Newton iterations per level (paper: five)
+  robust: RobustKernel = RobustKernel("cauchy", 0.1)
+  border: float = 2.0  # pixels excluded at the map edge, at every level
+  min_depth: float = 1e-3  # metres; closer points are invalid
+  min_points: int = 10  # fewer valid points: the element keeps its pose and fails
+  rcond: float = 1e-6  # singularity threshold on the Jacobi-scaled Hessian's pivots
+  normalize_features: bool = True
+  detach_between_levels: bool = True
+  remat: bool = False  # jax.checkpoint each iteration (memory for backward)
+
+
+class PyramidLevel(NamedTuple):
+  """Features of one level for a batch: the scan side per point, the image side per pixel."""
+  point_features: Array  # [B, N, D]
+  point_weights: Array  # [B, N]  w_P; zero for padded points
+  image_features: Array  # [B, h, w, D]
+  image_weights: Array  # [B, h, w]  w_I
+
+
+class RefineResult(NamedTuple):
+  T_cam_scan: Array  # [B, 4, 4] after the finest level
+  T_levels: Array  # [L, B, 4, 4] after each level, coarse to fine
+  failed: Array  # [B] bool, a step failed at some level
+  failed_levels: Array  # [L, B] bool
+  trace: LevelTrace  # fields [L, B, num_iters]
+
+
+def initial_pose(quat: Array, t_tilde: Array, scale: Array) -> Array:
+  """T_cam_scan [..., 4, 4] from the scan pose head: R(Q^P) and t = sg(s) * t~^P.
+
+  quat [..., 4] (x, y, z, w), t_tilde [..., 3] up to scale, scale [...] metric. The
+  stop_gradient keeps the scale trained by its own loss only (paper, "Training Loss").
+  """
+  t = jax.lax.stop_gradient(scale)[..., None] * t_tilde
+  return geo.make_pose(geo.quat_to_matrix(quat), t)
+
+
+def level_intrinsics(K: Array, image_hw: tuple[int, int], level_hw: tuple[int, int]) -> Array:
+  """K [..., 3, 3] of a full-image map of size level_hw, from the image's K."""
+  return geo.scale_intrinsics(K, (level_hw[1] / image_hw[1], level_hw[0] / image_hw[0]))
+
+
+def _l2_normalize(x: Array, eps: float = 1e-6) -> Array:
+  return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, -1, keepdims=True), eps * eps))
+
+
+def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Array,
+           image_hw: tuple[int, int], config: AlignConfig = AlignConfig(),
+           damping: Array | float = 0.0) -> RefineResult:
+  """Refine T_cam_scan [B, 4, 4] for scan points [B, N, 3] (scan frame).
+
+  levels: coarse to fine. K [B, 3, 3] at image resolution image_hw = (H, W).
+  damping: lambda per level, broadcastable to [L, 6] (0 = Gauss-Newton).
+  """
+  damping = jnp.broadcast_to(jnp.asarray(damping, T_init.dtype), (len(levels), 6))
+  solve = jax.vmap(lambda T, P, fp, wp, im, k, lam: gauss_newton(
+      T, P, fp, wp, im, k, lam, num_iters=config.num_iters, robust=config.robust,
+      border=config.border, min_depth=config.min_depth, min_points=config.min_points,
+      rcond=config.rcond, remat=config.remat), in_axes=(0, 0, 0, 0, 0, 0, None))
+
+  T = T_init
+  outputs = []
+  for lam, level in zip(damping, levels):
+    point_features, image_features = level.point_features, level.image_features
+    if config.normalize_features:
+      point_features, image_features = _l2_normalize(point_features), _l2_normalize(image_features)
+    image_map = jax.vmap(pack_image_map)(image_features, level.image_weights)
+    K_level = level_intrinsics(K, image_hw, image_features.shape[1:3])
+    T, failed, trace = solve(T, points, point_features, level.point_weights, image_map,
+                             K_level, lam)
+    outputs.append((T, failed, trace))
+    if config.detach_between_levels:
+      T = jax.lax.stop_gradient(T)
+
+  T_levels = jnp.stack([o[0] for o in outputs])
+  failed_levels = jnp.stack([o[1] for o in outputs])
+  trace = jax.tree.map(lambda *x: jnp.stack(x), *[o[2] for o in outputs])
+  return RefineResult(T_levels[-1], T_levels, jnp.any(failed_levels, 0), failed_levels, trace)

@@ -1,0 +1,96 @@
+"""Residuals, analytic Jacobian, robust weights and normal equations of one level."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drs_vpt_jax import align
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align import synthetic
+
+
+def _level_problem(dtype, seed=0, n=300):
+  """One element of a small synthetic problem, perturbed off the ground truth."""
+  p = synthetic.make_problem(seed, num_points=n, dim=8, image_hw=(60, 80), level_scales=(1.0,),
+                             corr_px=(3.0,))
+  T = synthetic.perturb(p.T_gt, 2.0, 0.2, np.random.default_rng(seed))[0]
+  lvl = p.levels[0]
+  image_map = align.pack_image_map(lvl.image_features[0], lvl.image_weights[0])
+  cast = lambda x: jnp.asarray(x, dtype)
+  return (cast(T), cast(p.points[0]), cast(lvl.point_features[0]), cast(lvl.point_weights[0]),
+          cast(image_map), cast(p.K[0]))
+
+
+@pytest.mark.parametrize("kernel", [align.RobustKernel("l2"), align.RobustKernel("cauchy", 0.1),
+                                    align.RobustKernel("barron", 0.5, alpha=1.0),
+                                    align.RobustKernel("barron", 0.5, alpha=-2.0),
+                                    align.RobustKernel("huber", 0.3)])
+def test_robust_weight_is_derivative_of_rho(kernel):
+  with jax.enable_x64(True):
+    s = jnp.linspace(1e-4, 4.0, 57)
+    rho, weight = kernel(s)
+    drho = jax.vmap(jax.grad(lambda x: kernel(x)[0]))(s)
+    np.testing.assert_allclose(np.asarray(weight), np.asarray(drho), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(kernel(jnp.zeros(1))[1]), 1.0)  # rho'(0) = 1
+
+
+def test_cauchy_is_pixloc_scaled_barron_and_barron_limits():
+  s = jnp.linspace(0, 4, 9)
+  _, w = align.RobustKernel("cauchy", 0.1)(s)
+  np.testing.assert_allclose(np.asarray(w), 1 / (1 + 50 * np.asarray(s)), rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(align.RobustKernel("barron", 0.1, 0.0)(s)[0]),
+                             np.asarray(align.RobustKernel("cauchy", 0.1)(s)[0]), rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(align.RobustKernel("barron", 0.1, 2.0)(s)[0]), s)
+  # alpha = 1, c = 2, divided by 4: PixLoc's reprojection penalty sqrt(s + 4) - 2.
+  np.testing.assert_allclose(np.asarray(align.RobustKernel("barron", 2.0, 1.0)(s)[0]) / 4,
+                             np.sqrt(np.asarray(s) + 4) - 2, rtol=1e-6, atol=1e-7)
+  with pytest.raises(ValueError, match="robust kernel name"):
+    align.RobustKernel("tukey")
+
+
+def test_residual_jacobian_matches_finite_differences_float64():
+  with jax.enable_x64(True):
+    T, P, fp, wp, image_map, K = _level_problem(jnp.float64)
+    lin = align.linearize(T, P, fp, wp, image_map, K)
+    J = np.asarray(align.jacobian(lin))
+
+    def residual(xi):
+      return align.linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, image_map, K).residual
+
+    eps = 1e-6
+    fd = np.stack([(np.asarray(residual(jnp.asarray(e))) - np.asarray(residual(jnp.asarray(-e))))
+                   / (2 * eps) for e in np.eye(6) * eps], -1)
+    # Compare points valid and > 1e-3 px from a bilinear cell boundary (FD moves u by ~1e-4 px).
+    uv, _ = geo.project(geo.transform(T, P), K, image_map.shape[:2])
+    frac = np.asarray(uv) % 1.0
+    keep = np.asarray(lin.valid) & np.all((frac > 1e-3) & (frac < 1 - 1e-3), -1)
+    assert keep.sum() > 200
+    err = np.abs(J[keep] - fd[keep]).max() / np.abs(fd[keep]).max()
+    assert err < 1e-6, err
+
+
+def test_fused_normal_equations_equal_full_jacobian_form():
+  with jax.enable_x64(True):
+    T, P, fp, wp, image_map, K = _level_problem(jnp.float64, seed=1)
+    lin = align.linearize(T, P, fp, wp, image_map, K)
+    kernel = align.RobustKernel("cauchy", 0.1)
+    ne = align.normal_equations(lin, kernel)
+    J = np.asarray(align.jacobian(lin))
+    r = np.asarray(lin.residual)
+    w = np.asarray(lin.weight) * np.asarray(kernel(jnp.sum(lin.residual**2, -1))[1])
+    np.testing.assert_allclose(np.asarray(ne.H), np.einsum("ndk,n,ndl->kl", J, w, J), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(ne.g), np.einsum("ndk,n,nd->k", J, w, r), rtol=1e-10)
+    assert int(ne.num_valid) == int(np.asarray(lin.valid).sum())
+
+
+def test_invalid_points_contribute_exact_zeros():
+  T, P, fp, wp, image_map, K = _level_problem(jnp.float32, seed=2, n=50)
+  P = P.at[0].set(jnp.nan).at[1].set(jnp.inf)
+  fp = fp.at[2].set(jnp.nan)
+  wp = wp.at[3].set(0.0)
+  lin = align.linearize(T, P, fp, wp, image_map, K)
+  assert not np.asarray(lin.valid)[:4].any()
+  for x in lin[:4]:
+    assert np.isfinite(np.asarray(x)).all()
+    assert np.all(np.asarray(x)[:4] == 0)
