@@ -15,11 +15,9 @@ def _level_problem(dtype, seed=0, n=300):
   p = synthetic.make_problem(seed, num_points=n, dim=8, image_hw=(60, 80), level_scales=(1.0,),
                              corr_px=(3.0,))
   T = synthetic.perturb(p.T_gt, 2.0, 0.2, np.random.default_rng(seed))[0]
-  lvl = p.levels[0]
-  image_map = align.pack_image_map(lvl.image_features[0], lvl.image_weights[0])
+  lvl = jax.tree.map(lambda x: jnp.asarray(x[0], dtype), p.levels[0])
   cast = lambda x: jnp.asarray(x, dtype)
-  return (cast(T), cast(p.points[0]), cast(lvl.point_features[0]), cast(lvl.point_weights[0]),
-          cast(image_map), cast(p.K[0]))
+  return cast(T), cast(p.points[0]), *lvl, cast(p.K[0])
 
 
 @pytest.mark.parametrize("kernel", [align.RobustKernel("l2"), align.RobustKernel("cauchy", 0.1),
@@ -51,18 +49,18 @@ def test_cauchy_is_pixloc_scaled_barron_and_barron_limits():
 
 def test_residual_jacobian_matches_finite_differences_float64():
   with jax.enable_x64(True):
-    T, P, fp, wp, image_map, K = _level_problem(jnp.float64)
-    lin = align.linearize(T, P, fp, wp, image_map, K)
+    T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64)
+    lin = align.linearize(T, P, fp, wp, fi, wi, K)
     J = np.asarray(align.jacobian(lin))
 
     def residual(xi):
-      return align.linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, image_map, K).residual
+      return align.linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, fi, wi, K).residual
 
     eps = 1e-6
     fd = np.stack([(np.asarray(residual(jnp.asarray(e))) - np.asarray(residual(jnp.asarray(-e))))
                    / (2 * eps) for e in np.eye(6) * eps], -1)
     # Compare points valid and > 1e-3 px from a bilinear cell boundary (FD moves u by ~1e-4 px).
-    uv, _ = geo.project(geo.transform(T, P), K, image_map.shape[:2])
+    uv, _ = geo.project(geo.transform(T, P), K, fi.shape[:2])
     frac = np.asarray(uv) % 1.0
     keep = np.asarray(lin.valid) & np.all((frac > 1e-3) & (frac < 1 - 1e-3), -1)
     assert keep.sum() > 200
@@ -72,8 +70,8 @@ def test_residual_jacobian_matches_finite_differences_float64():
 
 def test_fused_normal_equations_equal_full_jacobian_form():
   with jax.enable_x64(True):
-    T, P, fp, wp, image_map, K = _level_problem(jnp.float64, seed=1)
-    lin = align.linearize(T, P, fp, wp, image_map, K)
+    T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64, seed=1)
+    lin = align.linearize(T, P, fp, wp, fi, wi, K)
     kernel = align.RobustKernel("cauchy", 0.1)
     ne = align.normal_equations(lin, kernel)
     J = np.asarray(align.jacobian(lin))
@@ -84,13 +82,16 @@ def test_fused_normal_equations_equal_full_jacobian_form():
     assert int(ne.num_valid) == int(np.asarray(lin.valid).sum())
 
 
-def test_invalid_points_contribute_exact_zeros():
-  T, P, fp, wp, image_map, K = _level_problem(jnp.float32, seed=2, n=50)
-  P = P.at[0].set(jnp.nan).at[1].set(jnp.inf)
-  fp = fp.at[2].set(jnp.nan)
-  wp = wp.at[3].set(0.0)
-  lin = align.linearize(T, P, fp, wp, image_map, K)
-  assert not np.asarray(lin.valid)[:4].any()
-  for x in lin[:4]:
-    assert np.isfinite(np.asarray(x)).all()
-    assert np.all(np.asarray(x)[:4] == 0)
+def test_corrupt_points_are_excluded_exactly():
+  """NaN/Inf points or features and zero weights: the system equals that without them."""
+  T, P, fp, wp, fi, wi, K = _level_problem(jnp.float32, seed=2, n=50)
+  bad_P = P.at[0].set(jnp.nan).at[1].set(jnp.inf)
+  bad_fp = fp.at[2].set(jnp.nan).at[4, 3].set(jnp.inf)
+  bad_wp = wp.at[3].set(0.0)
+  kernel = align.RobustKernel("cauchy", 0.1)
+  ne = align.normal_equations(align.linearize(T, bad_P, bad_fp, bad_wp, fi, wi, K), kernel)
+  keep = slice(5, None)
+  ref = align.normal_equations(align.linearize(T, P[keep], fp[keep], wp[keep], fi, wi, K), kernel)
+  for got, want in zip(ne, ref):
+    assert np.isfinite(np.asarray(got)).all()
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)

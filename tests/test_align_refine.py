@@ -24,21 +24,20 @@ def test_undamped_step_equals_jaxopt_gauss_newton():
   p = synthetic.make_problem(0, num_points=300, dim=8, image_hw=(60, 80), level_scales=(1.0,),
                              corr_px=(3.0,))
   T = synthetic.perturb(p.T_gt, 2.0, 0.2, np.random.default_rng(0))[0]
-  lvl = p.levels[0]
-  image_map = align.pack_image_map(lvl.image_features[0], lvl.image_weights[0])
-  P, fp, wp, K = p.points[0], lvl.point_features[0], lvl.point_weights[0], p.K[0]
-  kernel = align.RobustKernel("cauchy", 0.1)
-  xi, ok, _ = align.gn_step(T, P, fp, wp, image_map, K, 0.0, robust=kernel, border=2.0,
-                            min_depth=1e-3, min_points=10, rcond=1e-6)
+  lvl = jax.tree.map(lambda x: x[0], p.levels[0])
+  P, K = p.points[0], p.K[0]
+  config = align.AlignConfig()
+  kernel = config.robust
+  xi, ok, _ = align.gn_step(T, P, lvl, K, 0.0, config)
 
   # The same least-squares problem for jaxopt: IRLS weights and validity frozen at T,
   # residual sqrt(w) (F_P - F_I(pi(exp(xi) T P))) with jaxopt's own autodiff Jacobian.
-  lin = align.linearize(T, P, fp, wp, image_map, K)
+  lin = align.linearize(T, P, *lvl, K)
   w = lin.weight * kernel(jnp.sum(lin.residual**2, -1))[1]
 
   def residual(x):
     uv, _ = geo.project(geo.transform(geo.matmul(geo.se3_exp(x), T), P), K, (60, 80))
-    r = fp - geo.bilinear_sample(image_map, uv)[0][:, :-1]
+    r = lvl.point_features - geo.bilinear_sample(lvl.image_features, uv)[0]
     return (jnp.sqrt(w)[:, None] * jnp.where(lin.valid[:, None], r, 0.0)).ravel()
 
   ref = jaxopt.GaussNewton(residual_fun=residual, maxiter=1).run(jnp.zeros(6)).params

@@ -94,4 +94,4 @@ def test_bilinear_gradient_matches_finite_differences_away_from_cell_boundaries(
     for n in range(50):
       f = lambda x: geo.bilinear_sample(fm, jnp.asarray(x)[None])[0][0]
       fd = _central_difference(f, uv[n])
-      np.testing.assert_allclose(np.asarray(grad[n]), fd, rtol=1e-6, atol=1e-9)
+      np.testing.assert_allclose(np.asarray(grad[:, n]).T, fd, rtol=1e-6, atol=1e-9)

@@ -1,10 +1,10 @@
 """Differentiable direct image-scan alignment: robust IRLS Gauss-Newton, coarse to fine."""
 
-from drs_vpt_jax.align.gauss_newton import LevelTrace, gauss_newton, gn_step
+from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel, gauss_newton,
+                                            gn_step)
 from drs_vpt_jax.align.loss import ReprojectionLossConfig, reprojection_loss
-from drs_vpt_jax.align.refine import (AlignConfig, PyramidLevel, RefineResult, initial_pose,
-                                      level_intrinsics, refine)
+from drs_vpt_jax.align.refine import RefineResult, initial_pose, level_intrinsics, refine
 from drs_vpt_jax.align.residuals import (Linearization, NormalEquations, jacobian, linearize,
-                                         normal_equations, pack_image_map, uv_jacobian)
+                                         normal_equations, uv_jacobian)
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.align.solver import damped_step, damping_from_logit

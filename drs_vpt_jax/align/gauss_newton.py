@@ -9,6 +9,7 @@ the rest of the level and is flagged.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -22,6 +23,31 @@ from drs_vpt_jax.align.solver import damped_step
 Array = jax.Array
 
 
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
+  """Static settings of the refinement (hashable: safe as a jit static argument)."""
+  num_iters: int = 5  # Gauss-Newton iterations per level (paper: five)
+  robust: RobustKernel = RobustKernel("cauchy", 0.1)
+  border: float = 2.0  # pixels excluded at the map edge, at every level
+  min_depth: float = 1e-3  # metres; closer points are invalid
+  min_points: int = 10  # fewer valid points: the element keeps its pose and fails
+  rcond: float = 1e-6  # singularity threshold on the Jacobi-scaled Hessian's pivots
+  normalize_features: bool = True
+  detach_between_levels: bool = True
+  remat: bool = False  # jax.checkpoint each iteration (memory for backward)
+
+
+class PyramidLevel(NamedTuple):
+  """Features of one level: the scan side per point, the image side per pixel.
+
+  Shapes are batched [B, ...] as below, or per element (no B) inside the vmapped solver.
+  """
+  point_features: Array  # [B, N, D]
+  point_weights: Array  # [B, N]  w_P; zero for padded points
+  image_features: Array  # [B, h, w, D]
+  image_weights: Array  # [B, h, w]  w_I
+
+
 class LevelTrace(NamedTuple):
   """What one level did, per iteration (one element): cost and valid count before each step."""
   cost: Array  # [num_iters]
@@ -29,35 +55,33 @@ class LevelTrace(NamedTuple):
   step_norm: Array  # [num_iters] |xi|
 
 
-def gn_step(T: Array, points: Array, point_features: Array, point_weights: Array,
-            image_map: Array, K: Array, damping: Array, *, robust: RobustKernel,
-            border: float, min_depth: float, min_points: int, rcond: float
-            ) -> tuple[Array, Array, NormalEquations]:
-  """One IRLS Gauss-Newton step at T [4, 4]: (xi [6], ok, normal equations)."""
-  lin = linearize(T, points, point_features, point_weights, image_map, K, border=border,
-                  min_depth=min_depth)
-  ne = normal_equations(lin, robust)
-  xi, ok = damped_step(ne.H, ne.g, damping, rcond)
-  return xi, ok & (ne.num_valid >= min_points), ne
+def gn_step(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
+            config: AlignConfig) -> tuple[Array, Array, NormalEquations]:
+  """One IRLS Gauss-Newton step at T [4, 4] for one element: (xi [6], ok, normal equations)."""
+  lin = linearize(T, points, level.point_features, level.point_weights, level.image_features,
+                  level.image_weights, K, border=config.border, min_depth=config.min_depth)
+  ne = normal_equations(lin, config.robust)
+  xi, ok = damped_step(ne.H, ne.g, damping, config.rcond)
+  return xi, ok & (ne.num_valid >= config.min_points), ne
 
 
-def gauss_newton(T_init: Array, points: Array, point_features: Array, point_weights: Array,
-                 image_map: Array, K: Array, damping: Array, *, num_iters: int,
-                 robust: RobustKernel, border: float, min_depth: float, min_points: int,
-                 rcond: float, remat: bool = False) -> tuple[Array, Array, LevelTrace]:
-  """Run `num_iters` iterations at one level for one element. Returns (T, failed, trace)."""
+def gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
+                 config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
+  """`config.num_iters` iterations at one level for one element: (T, failed, trace).
+
+  T_init [4, 4]; points [N, 3]; level unbatched; K [3, 3] of this level; damping [6].
+  """
 
   def body(carry, _):
     T, failed = carry
-    xi, ok, ne = gn_step(T, points, point_features, point_weights, image_map, K, damping,
-                         robust=robust, border=border, min_depth=min_depth,
-                         min_points=min_points, rcond=rcond)
+    xi, ok, ne = gn_step(T, points, level, K, damping, config)
     failed = failed | ~ok
     xi = jnp.where(failed, 0.0, xi)
     trace = LevelTrace(ne.cost, ne.num_valid, jnp.sqrt(jnp.sum(xi**2)))
     return (geo.matmul(geo.se3_exp(xi), T), failed), jax.lax.stop_gradient(trace)
 
-  if remat:
+  if config.remat:
     body = jax.checkpoint(body)
-  (T, failed), trace = jax.lax.scan(body, (T_init, jnp.zeros((), bool)), None, length=num_iters)
+  init = (T_init, jnp.zeros((), bool))
+  (T, failed), trace = jax.lax.scan(body, init, None, length=config.num_iters)
   return T, failed, trace

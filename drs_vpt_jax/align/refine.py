@@ -15,40 +15,15 @@ Choices the paper leaves open, made here (PixLoc's defaults):
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import LevelTrace, gauss_newton
-from drs_vpt_jax.align.residuals import pack_image_map
-from drs_vpt_jax.align.robust import RobustKernel
+from drs_vpt_jax.align.gauss_newton import AlignConfig, LevelTrace, PyramidLevel, gauss_newton
 
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class AlignConfig:
-  """Static settings of the refinement (hashable: safe as a jit static argument)."""
-  num_iters: int = 5  # Gauss-Newton iterations per level (paper: five)
-  robust: RobustKernel = RobustKernel("cauchy", 0.1)
-  border: float = 2.0  # pixels excluded at the map edge, at every level
-  min_depth: float = 1e-3  # metres; closer points are invalid
-  min_points: int = 10  # fewer valid points: the element keeps its pose and fails
-  rcond: float = 1e-6  # singularity threshold on the Jacobi-scaled Hessian's pivots
-  normalize_features: bool = True
-  detach_between_levels: bool = True
-  remat: bool = False  # jax.checkpoint each iteration (memory for backward)
-
-
-class PyramidLevel(NamedTuple):
-  """Features of one level for a batch: the scan side per point, the image side per pixel."""
-  point_features: Array  # [B, N, D]
-  point_weights: Array  # [B, N]  w_P; zero for padded points
-  image_features: Array  # [B, h, w, D]
-  image_weights: Array  # [B, h, w]  w_I
 
 
 class RefineResult(NamedTuple):
@@ -87,21 +62,16 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
   damping: lambda per level, broadcastable to [L, 6] (0 = Gauss-Newton).
   """
   damping = jnp.broadcast_to(jnp.asarray(damping, T_init.dtype), (len(levels), 6))
-  solve = jax.vmap(lambda T, P, fp, wp, im, k, lam: gauss_newton(
-      T, P, fp, wp, im, k, lam, num_iters=config.num_iters, robust=config.robust,
-      border=config.border, min_depth=config.min_depth, min_points=config.min_points,
-      rcond=config.rcond, remat=config.remat), in_axes=(0, 0, 0, 0, 0, 0, None))
-
+  solve = jax.vmap(lambda T, P, level, k, lam: gauss_newton(T, P, level, k, lam, config),
+                   in_axes=(0, 0, 0, 0, None))
   T = T_init
   outputs = []
   for lam, level in zip(damping, levels):
-    point_features, image_features = level.point_features, level.image_features
     if config.normalize_features:
-      point_features, image_features = _l2_normalize(point_features), _l2_normalize(image_features)
-    image_map = jax.vmap(pack_image_map)(image_features, level.image_weights)
-    K_level = level_intrinsics(K, image_hw, image_features.shape[1:3])
-    T, failed, trace = solve(T, points, point_features, level.point_weights, image_map,
-                             K_level, lam)
+      level = level._replace(point_features=_l2_normalize(level.point_features),
+                             image_features=_l2_normalize(level.image_features))
+    K_level = level_intrinsics(K, image_hw, level.image_features.shape[1:3])
+    T, failed, trace = solve(T, points, level, K_level, lam)
     outputs.append((T, failed, trace))
     if config.detach_between_levels:
       T = jax.lax.stop_gradient(T)

@@ -9,9 +9,11 @@ The full Jacobian is never built in the solver: with G_j = dF_I/du (D x 2) and
 A_j = du/dxi (2 x 6), J_j^T J_j = A_j^T (G_j^T G_j) A_j and J_j^T r_j = -A_j^T G_j^T r_j, so the
 per-point work is O(D) instead of O(36 D) (`normal_equations`).
 
-A point is valid when it projects in front of the camera inside the map minus a border, has
-positive weight, and every quantity it contributes is finite; invalid points contribute zeros
-(never NaN), so padded or corrupt points can stay in static-shape arrays.
+A point counts when it projects in front of the camera inside the map minus a border, has
+positive weight, and every quantity it contributes to the normal equations is finite; the
+finiteness test runs on the per-point reductions (|r|^2, G^T G, G^T r), not on the D-wide rows,
+which saves three passes over the data. Points that do not count contribute exact zeros, so
+padded or corrupt points can stay in static-shape arrays.
 """
 
 from __future__ import annotations
@@ -29,17 +31,16 @@ HIGHEST = jax.lax.Precision.HIGHEST
 
 
 class Linearization(NamedTuple):
-  """One level linearised at one pose (one batch element, N points, D channels)."""
-  residual: Array  # [N, D]  F_P - F_I(u), zero where invalid
-  feature_grad: Array  # [N, D, 2]  dF_I/du at u
+  """One level linearised at one pose (one batch element, N points, D channels).
+
+  Rows of points that are not `valid` are unspecified and may be non-finite;
+  `normal_equations` excludes them, and points whose contributions are non-finite.
+  """
+  residual: Array  # [N, D]  F_P - F_I(u)
+  feature_grad: Array  # [2, N, D]  dF_I/du and dF_I/dv at u
   uv_jacobian: Array  # [N, 2, 6]  du/dxi
-  weight: Array  # [N]  w_P * w_I(u) * valid
-  valid: Array  # [N] bool
-
-
-def pack_image_map(features: Array, weights: Array) -> Array:
-  """Image features [H, W, D] and confidences [H, W] as one [H, W, D + 1] map (one gather)."""
-  return jnp.concatenate([features, weights[..., None].astype(features.dtype)], -1)
+  weight: Array  # [N]  w_P * w_I(u), zero where not valid
+  valid: Array  # [N] bool: in view, positive finite weight
 
 
 def uv_jacobian(p_cam: Array, K: Array, min_depth: float) -> Array:
@@ -51,52 +52,60 @@ def uv_jacobian(p_cam: Array, K: Array, min_depth: float) -> Array:
 
 
 def linearize(T_cam_scan: Array, points: Array, point_features: Array, point_weights: Array,
-              image_map: Array, K: Array, *, border: float = 2.0,
+              image_features: Array, image_weights: Array, K: Array, *, border: float = 2.0,
               min_depth: float = 1e-3) -> Linearization:
   """Residuals and Jacobian factors of one level at one pose.
 
   T_cam_scan [4, 4]; points [N, 3] in the scan frame; point_features [N, D];
-  point_weights [N]; image_map [H, W, D + 1] from `pack_image_map`; K [3, 3] of this level.
+  point_weights [N]; image_features [H, W, D]; image_weights [H, W]; K [3, 3] of this level.
+  (Features and confidences are sampled separately: packing them into one [H, W, D + 1] map
+  saves a gather but costs slicing copies, measured slower on CPU.)
   """
-  h, w = image_map.shape[:2]
+  h, w = image_features.shape[:2]
   p_cam = geo.transform(T_cam_scan, points)
   uv, in_view = geo.project(p_cam, K, (h, w), border, min_depth)
-  sampled, grad = geo.bilinear_sample(image_map, uv)
-  residual = point_features - sampled[:, :-1]
-  feature_grad = grad[:, :-1]
-  weight = point_weights * sampled[:, -1]
-  A = uv_jacobian(p_cam, K, min_depth)
-
-  valid = (in_view & (weight > 0) & jnp.isfinite(weight)
-           & jnp.all(jnp.isfinite(residual), -1)
-           & jnp.all(jnp.isfinite(feature_grad), (-2, -1))
-           & jnp.all(jnp.isfinite(A), (-2, -1)))
-  zero = lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0)
-  return Linearization(zero(residual), zero(feature_grad), zero(A), zero(weight), valid)
+  sampled, grad = geo.bilinear_sample(image_features, uv)
+  weight = point_weights * geo.bilinear_sample(image_weights[..., None], uv)[0][:, 0]
+  valid = in_view & (weight > 0) & jnp.isfinite(weight)
+  return Linearization(point_features - sampled, grad, uv_jacobian(p_cam, K, min_depth),
+                       jnp.where(valid, weight, 0.0), valid)
 
 
 def jacobian(lin: Linearization) -> Array:
   """The full residual Jacobian dr/dxi [N, D, 6] (reference form; the solver never builds it)."""
-  return -jnp.einsum("ndi,nik->ndk", lin.feature_grad, lin.uv_jacobian, precision=HIGHEST)
+  return -jnp.einsum("ind,nik->ndk", lin.feature_grad, lin.uv_jacobian, precision=HIGHEST)
 
 
 class NormalEquations(NamedTuple):
   H: Array  # [6, 6]  J^T W J
   g: Array  # [6]     J^T W r
   cost: Array  # []   E = sum_j w_j rho(|r_j|^2)
-  num_valid: Array  # [] int32, points with non-zero weight
+  num_valid: Array  # [] int32, points that contributed
 
 
 def normal_equations(lin: Linearization, robust: RobustKernel) -> NormalEquations:
-  """Iteratively reweighted Gauss-Newton system with W = w_conf * rho'(|r|^2)."""
-  sq = jnp.sum(lin.residual**2, -1)
-  rho, rho_prime = robust(sq)
-  w = lin.weight * rho_prime
-  G, A = lin.feature_grad, lin.uv_jacobian
-  GtG = jnp.einsum("ndi,ndj->nij", G, G, precision=HIGHEST)  # [N, 2, 2]
-  Gtr = jnp.einsum("ndi,nd->ni", G, lin.residual, precision=HIGHEST)  # [N, 2]
-  WGtGA = jnp.einsum("nij,njk->nik", w[:, None, None] * GtG, A, precision=HIGHEST)
-  H = jnp.einsum("nik,nil->kl", A, WGtGA, precision=HIGHEST)
-  g = -jnp.einsum("nik,ni->k", A, w[:, None] * Gtr, precision=HIGHEST)
-  cost = jnp.sum(lin.weight * rho)
-  return NormalEquations(H, g, cost, jnp.sum(lin.valid).astype(jnp.int32))
+  """Iteratively reweighted Gauss-Newton system with W = w_conf * rho'(|r|^2).
+
+  Per point J^T J = A^T (G^T G) A and J^T r = -A^T G^T r, with G = [g_u, g_v] (D x 2) and
+  A = du/dxi (2 x 6). The D-reductions are dot products over the minor axis (batched
+  einsums of N tiny matrices lower to N small matmuls on CPU, measured 2-3x slower).
+  """
+  dot = lambda a, b: jnp.einsum("nd,nd->n", a, b, precision=HIGHEST)
+  gu, gv = lin.feature_grad
+  r = lin.residual
+  sq, guu, guv, gvv, bu, bv = dot(r, r), dot(gu, gu), dot(gu, gv), dot(gv, gv), dot(gu, r), dot(gv, r)
+  A = lin.uv_jacobian
+  ok = (lin.valid & jnp.isfinite(sq + guu + gvv + guv + bu + bv)
+        & jnp.isfinite(jnp.sum(A, (1, 2))))
+  rho, rho_prime = robust(jnp.where(ok, sq, 0.0))
+  w = jnp.where(ok, lin.weight * rho_prime, 0.0)
+  zero = lambda x: jnp.where(ok, x, 0.0)
+  A = jnp.where(ok[:, None, None], A, 0.0)
+  Au, Av = A[:, 0], A[:, 1]
+  Muu, Muv, Mvv = zero(w * guu), zero(w * guv), zero(w * gvv)
+  mm = lambda a, b: jnp.einsum("nk,nl->kl", a, b, precision=HIGHEST)
+  H = mm(Au, Muu[:, None] * Au + Muv[:, None] * Av) + mm(Av, Muv[:, None] * Au + Mvv[:, None] * Av)
+  vec = lambda c, a: jnp.einsum("n,nk->k", c, a, precision=HIGHEST)
+  g = -(vec(zero(w * bu), Au) + vec(zero(w * bv), Av))
+  cost = jnp.sum(jnp.where(ok, lin.weight * rho, 0.0))
+  return NormalEquations(H, g, cost, jnp.sum(ok).astype(jnp.int32))

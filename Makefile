@@ -1,0 +1,34 @@
+# make test   creates .venv, installs the package with its test and torch extras, runs pytest
+# make train  runs the main job on the embedded synthetic default (today: the alignment demo)
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# torch 2.13.0 (CPU build) lies on this kind of machine's disk; installing it first keeps the
+# torch extra from pulling a multi-GB CUDA build.
+TORCH ?= torch==2.13.0
+
+.PHONY: install test train bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -e ".[test,torch]"
+	touch $(STAMP)
+
+# pytest exits 5 when it collects no tests; that is not a failure of the suite.
+test: $(STAMP)
+	JAX_PLATFORMS=cpu $(PY) -m pytest -n 2 --durations=10 tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+
+train: $(STAMP)
+	$(PY) -m drs_vpt_jax.align.demo --out=out/align_demo
+
+bench: $(STAMP)
+	$(PY) benchmarks/align.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

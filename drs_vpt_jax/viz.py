@@ -1,0 +1,91 @@
+"""Pictures: scan overlays coloured by depth or any per-point value, feature PCA images, side-by-side panels, PNG output.
+
+NumPy and Pillow only (host side); inputs may be JAX or NumPy arrays.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+# Anchor colours of a perceptually ordered near-to-far map (blue, cyan, green, yellow, red).
+_ANCHORS = np.array([[48, 18, 160], [30, 150, 230], [60, 210, 110], [240, 220, 40],
+                     [200, 30, 20]], np.float64)
+
+
+def colormap(x: np.ndarray) -> np.ndarray:
+  """Values in [0, 1] [...] -> uint8 RGB [..., 3], piecewise linear through _ANCHORS."""
+  x = np.clip(np.asarray(x, np.float64), 0.0, 1.0) * (len(_ANCHORS) - 1)
+  i = np.minimum(np.floor(x).astype(int), len(_ANCHORS) - 2)
+  a = (x - i)[..., None]
+  return ((1 - a) * _ANCHORS[i] + a * _ANCHORS[i + 1]).astype(np.uint8)
+
+
+def normalize_robust(x: np.ndarray, lo_pct: float = 2.0, hi_pct: float = 98.0) -> np.ndarray:
+  """Scale to [0, 1] between two percentiles of the finite values."""
+  x = np.asarray(x, np.float64)
+  finite = x[np.isfinite(x)]
+  if finite.size == 0:
+    return np.zeros_like(x)
+  lo, hi = np.percentile(finite, [lo_pct, hi_pct])
+  return np.clip((x - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+
+
+def feature_pca_rgb(features: np.ndarray) -> np.ndarray:
+  """[H, W, D] (or [N, D]) features -> uint8 RGB of the first three principal components."""
+  f = np.asarray(features, np.float64)
+  flat = f.reshape(-1, f.shape[-1])
+  flat = np.where(np.isfinite(flat), flat, 0.0)
+  centred = flat - flat.mean(0)
+  _, _, vt = np.linalg.svd(centred[::max(1, len(centred) // 20000)], full_matrices=False)
+  comps = centred @ vt[:3].T
+  if comps.shape[1] < 3:
+    comps = np.pad(comps, ((0, 0), (0, 3 - comps.shape[1])))
+  rgb = np.stack([normalize_robust(comps[:, k]) for k in range(3)], -1)
+  return (rgb * 255).astype(np.uint8).reshape(f.shape[:-1] + (3,))
+
+
+def overlay_points(image: np.ndarray, uv: np.ndarray, values: np.ndarray, valid: np.ndarray,
+                   radius: int = 1, value_range: tuple[float, float] | None = None,
+                   depth: np.ndarray | None = None) -> np.ndarray:
+  """Draw points uv [N, 2] coloured by values [N] (e.g. depth) on a uint8 RGB image copy.
+
+  Only `valid` [N] points are drawn, farthest first when `depth` [N] is given (else by value).
+  """
+  uv, values, valid = np.asarray(uv), np.asarray(values), np.asarray(valid, bool)
+  if value_range is None:
+    v = values[valid]
+    value_range = (float(v.min()), float(v.max())) if v.size else (0.0, 1.0)
+  lo, hi = value_range
+  colours = colormap((values - lo) / max(hi - lo, 1e-12))
+  img = Image.fromarray(np.asarray(image, np.uint8).copy())
+  draw = ImageDraw.Draw(img)
+  far_first = np.argsort(-(values if depth is None else np.asarray(depth)))
+  for n in far_first[valid[far_first]]:
+    u, v = uv[n]
+    draw.ellipse([u - radius, v - radius, u + radius, v + radius], fill=tuple(colours[n]))
+  return np.asarray(img)
+
+
+def panel(images: list[np.ndarray], titles: list[str] | None = None, gap: int = 6) -> np.ndarray:
+  """Images side by side on a white background, each optionally titled."""
+  title_h = 16 if titles else 0
+  h = max(im.shape[0] for im in images) + title_h
+  w = sum(im.shape[1] for im in images) + gap * (len(images) - 1)
+  canvas = Image.new("RGB", (w, h), (255, 255, 255))
+  draw = ImageDraw.Draw(canvas)
+  x = 0
+  for k, im in enumerate(images):
+    canvas.paste(Image.fromarray(np.asarray(im, np.uint8)), (x, title_h))
+    if titles:
+      draw.text((x + 4, 2), titles[k], fill=(0, 0, 0))
+    x += im.shape[1] + gap
+  return np.asarray(canvas)
+
+
+def save_png(path: str, image: np.ndarray) -> str:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  Image.fromarray(np.asarray(image, np.uint8)).save(path)
+  return path
