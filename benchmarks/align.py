@@ -18,6 +18,7 @@ with D = 24 channels and a 392x518 finest map (levels 1/4, 1/2, 1):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -30,14 +31,18 @@ import numpy as np
 SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
-def _median_ms(fn, reps: int) -> float:
+def _times_ms(fn, reps: int) -> np.ndarray:
   fn()  # warm-up (compilation, caches)
   times = []
   for _ in range(reps):
     start = time.perf_counter()
     fn()
     times.append(time.perf_counter() - start)
-  return float(np.median(times) * 1e3)
+  return np.asarray(times) * 1e3
+
+
+def _median_ms(fn, reps: int) -> float:
+  return float(np.median(_times_ms(fn, reps)))
 
 
 def _machine_bounds(reps: int) -> dict:
@@ -70,18 +75,22 @@ def _worker(args) -> dict:
       fine = p.levels[-1]
       K_fine = align.level_intrinsics(p.K, p.image_hw, fine.image_features.shape[1:3])
 
-      def iteration(T, P, level, K):
+      def iteration(T, P, level, K, config=config):
         xi, ok, _ = align.gn_step(T, P, level, K, 0.0, config)
         return geo.matmul(geo.se3_exp(xi), T), ok
 
       step = jax.jit(jax.vmap(iteration))
       step_args = (T0, p.points, fine, K_fine)
-      cost = step.lower(*step_args).compile().cost_analysis()
+      # XLA counts a loop body once, so count the same arithmetic without point blocking.
+      one_block = dataclasses.replace(config, chunk_size=n)
+      cost = jax.jit(jax.vmap(lambda *a: iteration(*a, config=one_block))).lower(
+          *step_args).compile().cost_analysis()
       cost = cost[0] if isinstance(cost, list) else cost
       refine = jax.jit(lambda T, P, lv, K: align.refine(T, P, lv, K, p.image_hw, config))
+      iter_times = _times_ms(lambda: step(*step_args)[0].block_until_ready(), args.reps)
       row = {
           "batch": batch, "points": n,
-          "iter_ms": _median_ms(lambda: step(*step_args)[0].block_until_ready(), args.reps),
+          "iter_ms": float(np.median(iter_times)), "iter_ms_min": float(iter_times.min()),
           "refine_ms": _median_ms(
               lambda: refine(T0, p.points, p.levels, p.K).T_cam_scan.block_until_ready(),
               max(3, args.reps // 4)),

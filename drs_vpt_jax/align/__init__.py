@@ -1,5 +1,6 @@
 """Differentiable direct image-scan alignment: robust IRLS Gauss-Newton, coarse to fine."""
 
+from drs_vpt_jax.align.configs import configs_from_dict
 from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel, gauss_newton,
                                             gn_step)
 from drs_vpt_jax.align.loss import ReprojectionLossConfig, reprojection_loss

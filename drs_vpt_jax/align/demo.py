@@ -1,6 +1,7 @@
 r"""Alignment demo: refine a perturbed pose on a synthetic problem and draw the result.
 
-  python -m drs_vpt_jax.align.demo --out=out/align_demo [--rot_deg=5 --trans_m=0.8]
+  python -m drs_vpt_jax.align.demo --config=configs/align.py --out=out/align_demo \
+      [--config.demo.rot_deg=5 --config.demo.trans_m=0.8 --config.align.num_iters=5]
 
 Builds a scan and a 3-level feature pyramid (1/4, 1/2, 1 of 392x518) whose ground-truth
 pose is known, perturbs the pose, runs the coarse-to-fine Gauss-Newton refinement (5
@@ -10,38 +11,40 @@ iterations per level), prints the error after each level and writes a before/aft
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
 
 from absl import app, flags
 import jax
+from ml_collections import config_flags
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.align import synthetic
-from drs_vpt_jax.align.refine import AlignConfig, refine
+from drs_vpt_jax.align.configs import configs_from_dict
+from drs_vpt_jax.align.gauss_newton import AlignConfig
+from drs_vpt_jax.align.refine import refine
 
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/align.py",
+                                          "Alignment config file (run from the repository root).")
 _OUT = flags.DEFINE_string("out", "out/align_demo", "Output directory.")
-_SEED = flags.DEFINE_integer("seed", 0, "Problem seed.")
-_POINTS = flags.DEFINE_integer("points", 5000, "Scan points.")
-_DIM = flags.DEFINE_integer("dim", 24, "Feature channels per level.")
-_HEIGHT = flags.DEFINE_integer("height", 392, "Image height.")
-_WIDTH = flags.DEFINE_integer("width", 518, "Image width.")
-_ROT = flags.DEFINE_float("rot_deg", 5.0, "Initial rotation error, degrees.")
-_TRANS = flags.DEFINE_float("trans_m", 0.8, "Initial translation offset, metres "
-                            "(scene depth 4-12 m).")
-_ITERS = flags.DEFINE_integer("iters", 5, "Gauss-Newton iterations per level.")
 
 
 def run(out_dir: str, seed: int, points: int, dim: int, image_hw: tuple[int, int],
-        rot_deg: float, trans_m: float, iters: int) -> dict:
-  """Run the demo; returns (and writes to out_dir/result.json) the per-level errors."""
+        rot_deg: float, trans_m: float, config: AlignConfig = AlignConfig()) -> dict:
+  """Run the demo; returns (and writes to out_dir/result.json) the per-level errors.
+
+  Translation offsets are in metres; the scene spans depths of 4 to 12 m.
+  """
   problem = synthetic.make_problem(seed, num_points=points, dim=dim, image_hw=image_hw,
                                    corr_px=(4.0, 4.0, 4.0))
   T_init = synthetic.perturb(problem.T_gt, rot_deg, trans_m, np.random.default_rng(seed + 1))
-  config = AlignConfig(num_iters=iters, normalize_features=False)  # features are exact samples
+  # The synthetic point features are exact samples of unit-norm maps (see synthetic.py).
+  config = dataclasses.replace(config, normalize_features=False)
+  iters = config.num_iters
   fn = jax.jit(lambda T, P, levels, K: refine(T, P, levels, K, image_hw, config))
   fn(T_init, problem.points, problem.levels, problem.K).T_cam_scan.block_until_ready()
   start = time.perf_counter()
@@ -94,8 +97,11 @@ def _overlay(problem, T_init, T_refined, rows) -> np.ndarray:
 
 def main(argv):
   del argv
-  run(_OUT.value, _SEED.value, _POINTS.value, _DIM.value, (_HEIGHT.value, _WIDTH.value),
-      _ROT.value, _TRANS.value, _ITERS.value)
+  cfg = _CONFIG.value
+  align_config, _ = configs_from_dict(cfg)
+  d = cfg.demo
+  run(_OUT.value, d.seed, d.points, d.dim, (d.height, d.width), d.rot_deg, d.trans_m,
+      align_config)
 
 
 if __name__ == "__main__":
