@@ -95,3 +95,14 @@ def test_corrupt_points_are_excluded_exactly():
   for got, want in zip(ne, ref):
     assert np.isfinite(np.asarray(got)).all()
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+
+
+def test_blocked_accumulation_equals_one_pass():
+  """Summing the system over padded blocks of points (cache blocking) changes nothing."""
+  T, P, fp, wp, fi, wi, K = _level_problem(jnp.float32, seed=3, n=250)
+  level = align.PyramidLevel(fp, wp, fi, wi)
+  one = align.accumulate_normal_equations(T, P, level, K, align.AlignConfig(chunk_size=250))
+  for chunk in (7, 64, 1000):
+    got = align.accumulate_normal_equations(T, P, level, K, align.AlignConfig(chunk_size=chunk))
+    for a, b in zip(got, one):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-6)

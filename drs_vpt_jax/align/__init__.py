@@ -1,8 +1,9 @@
 """Differentiable direct image-scan alignment: robust IRLS Gauss-Newton, coarse to fine."""
 
 from drs_vpt_jax.align.configs import configs_from_dict
-from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel, gauss_newton,
-                                            gn_step)
+from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel,
+                                            accumulate_normal_equations, gauss_newton, gn_step,
+                                            pad_points)
 from drs_vpt_jax.align.loss import ReprojectionLossConfig, reprojection_loss
 from drs_vpt_jax.align.refine import RefineResult, initial_pose, level_intrinsics, refine
 from drs_vpt_jax.align.residuals import (Linearization, NormalEquations, jacobian, linearize,

@@ -21,6 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from drs_vpt_jax.models.attention import dot_product_attention
 from drs_vpt_jax.models.pos_embed import GRID, resample_patch_embedding
 
 PATCH = 14
@@ -67,12 +68,14 @@ def _layer_norm(name: str) -> nn.LayerNorm:
 
 class Attention(nn.Module):
   heads: int
+  query_block: int = 256
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     b, n, c = x.shape
     qkv = nn.Dense(3 * c, name="qkv")(x).reshape(b, n, 3, self.heads, c // self.heads)
-    out = jax.nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
+    out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2],
+                                query_block=self.query_block)
     return nn.Dense(c, name="proj")(out.reshape(b, n, c))
 
 
@@ -92,19 +95,25 @@ class Mlp(nn.Module):
 
 class Block(nn.Module):
   config: ViTConfig
+  query_block: int = 256
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     c = self.config
     gamma = lambda name: self.param(name, nn.initializers.ones, (c.width,))
-    x = x + gamma("ls1") * Attention(c.heads, name="attn")(_layer_norm("norm1")(x))
+    attn = Attention(c.heads, self.query_block, name="attn")
+    x = x + gamma("ls1") * attn(_layer_norm("norm1")(x))
     return x + gamma("ls2") * Mlp(c.mlp_hidden, c.swiglu, name="mlp")(_layer_norm("norm2")(x))
 
 
 class DinoV2(nn.Module):
-  """DINOv2 encoder. `frozen` stops gradients at its output (DRS-VPT keeps it fixed)."""
+  """DINOv2 encoder. `frozen` stops gradients at its output (DRS-VPT keeps it fixed).
+
+  query_block: queries per block of the CPU attention path (`models/attention.py`).
+  """
   config: ViTConfig
   frozen: bool = True
+  query_block: int = 256
 
   @nn.compact
   def __call__(self, images: jax.Array, layers: Sequence[int] = ()
@@ -127,7 +136,7 @@ class DinoV2(nn.Module):
       x = jnp.concatenate([x[:, :1], jnp.broadcast_to(reg, (b, c.registers, c.width)), x[:, 1:]], 1)
     taps = {}
     for i in range(c.depth):
-      x = Block(c, name=f"blocks_{i}")(x)
+      x = Block(c, self.query_block, name=f"blocks_{i}")(x)
       if i in layers:
         taps[i] = x[:, 1 + c.registers:].reshape(b, h, w, c.width)
     tokens = _layer_norm("norm")(x)[:, 1 + c.registers:].reshape(b, h, w, c.width)
