@@ -209,10 +209,7 @@ def test_converter_rejects_missing_unexpected_and_misshaped_tensors():
 def test_mapanything_v1_encoder_key_set_is_exactly_upstream():
   """The converter's ViT-L/14 source names and shapes equal MapAnything V1's encoder.model.*."""
   import os
-  path = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference",
-                      "mapanything_v1_hf_keys.tsv")
-  if not os.path.exists(path):
-    pytest.skip("shared reference key list not available")
+  path = os.path.join(os.path.dirname(__file__), "data", "mapanything_v1_encoder_keys.tsv")
   upstream = {}
   for line in open(path):
     if line.startswith("encoder.model."):
@@ -278,3 +275,13 @@ def test_bad_image_size_is_rejected():
     DinoV2(ViTConfig(32, 1, 2, 64)).init(jax.random.key(0), jnp.ones((1, 30, 28, 3)))
   with pytest.raises(ValueError, match="unknown DINOv2 variant"):
     variant("H")
+
+
+def test_swiglu_model_matches_hf_transformers():
+  """The ViT-g block type (SwiGLU FFN), reduced, against HF's use_swiglu_ffn model."""
+  cfg = transformers.Dinov2Config(hidden_size=64, num_hidden_layers=2, num_attention_heads=4,
+                                  image_size=518, patch_size=14, layerscale_value=1.0,
+                                  layer_norm_eps=1e-6, use_swiglu_ffn=True)
+  model = _randomize(transformers.Dinov2Model(cfg))
+  got, ref, report = _run_both(model, 0, config=ViTConfig(64, 2, 4, 176, swiglu=True))
+  assert _rel_err(got, ref) <= 1e-4
