@@ -1,0 +1,152 @@
+"""Per-cloud Sonata structure for all encoder stages, and its padding to static buckets.
+
+`build_structure` follows Sonata's forward: grid-sample the scan, serialize the voxels in four
+orders, then per stage build attention patches for every order slot and 3x3x3 neighbours, and
+pool by stride 2 (lexicographic coarse voxels) into the next stage, which is serialized again at
+its own adaptive depth. Sonata draws a random permutation of the four orders at every stage
+(also at eval); here it is an explicit input, `order_permutations`, so a forward is replayable.
+Block i of a stage uses order slot i % 4.
+
+`pad_structure` turns it into int32 arrays of static shape: per stage a row cap N_s (a multiple of
+the patch size), masks, and sentinels pointing at an appended zero row (index N_s), so the jitted
+encoder gathers without branching; -1 marks padded rows in pooling maps (segment ops drop it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from drs_vpt_jax.models.ptv3_host import grid_sample as gs
+from drs_vpt_jax.models.ptv3_host import serialization, tables
+
+NUM_STAGES = 5
+PATCH_SIZE = 1024
+# Level-0 row caps; stage s gets round_up(ratio_s * cap, PATCH_SIZE). A cloud that overflows any
+# stage moves to the next bucket. Sparse LiDAR shrinks slowly under pooling: the shared KITTI
+# sweep keeps 1 / .83 / .55 / .28 / .12 of its voxels per stage at a 1.9 cm grid and
+# 1 / .47 / .19 / .07 / .03 at 10 cm; dense surfaces shrink about 4x per stage.
+BUCKETS = (8192, 16384, 32768, 65536, 131072)
+STAGE_RATIOS = (1.0, 0.85, 0.6, 0.35, 0.15)
+
+
+@dataclasses.dataclass
+class Stage:
+  grid_coord: np.ndarray  # [n, 3]
+  depth: int  # serialization depth (adaptive)
+  order: np.ndarray  # [4, n] point at each curve position, in the stage's permuted slot order
+  gather: np.ndarray  # [4, P, K] point per patch slot (n = empty)
+  key_valid: np.ndarray  # [4, P, K]
+  unpatch: np.ndarray  # [4, n] flat slot holding each point's output
+  neighbours: np.ndarray  # [n, 27] (n = none)
+  cluster: np.ndarray | None  # [n] child in the next stage; None at the last stage
+
+  @property
+  def size(self) -> int:
+    return len(self.grid_coord)
+
+
+@dataclasses.dataclass
+class CloudStructure:
+  sample: gs.GridSample  # level-0 voxelization of the raw scan
+  stages: list[Stage]
+
+
+def order_permutations(seed: int | np.random.Generator, num_stages: int = NUM_STAGES,
+                       num_orders: int = len(serialization.ORDERS)) -> np.ndarray:
+  """[num_stages, num_orders] random permutations of the order slots (Sonata's shuffle_orders)."""
+  rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+  return np.stack([rng.permutation(num_orders) for _ in range(num_stages)])
+
+
+def _stage(grid_coord: np.ndarray, permutation: np.ndarray, orders: tuple[str, ...],
+           patch_size: int, last: bool) -> tuple[Stage, np.ndarray | None]:
+  depth = serialization.adaptive_depth(grid_coord)
+  _, order, _ = serialization.serialize(grid_coord, orders, depth=depth)
+  order = order[permutation]
+  patches = [tables.patch_tables(o, patch_size) for o in order]
+  coarse, cluster = (None, None) if last else tables.grid_pool(grid_coord)
+  stage = Stage(grid_coord, depth, order, np.stack([p[0] for p in patches]),
+                np.stack([p[1] for p in patches]), np.stack([p[2] for p in patches]),
+                tables.neighbour_table(grid_coord), cluster)
+  return stage, coarse
+
+
+def build_structure(coord: np.ndarray, grid_size: float, permutations: np.ndarray,
+                    sample_seed: int | np.random.RandomState = 0, *,
+                    orders: tuple[str, ...] = serialization.ORDERS,
+                    patch_size: int = PATCH_SIZE) -> CloudStructure:
+  """All stages of one raw scan coord [N, 3]; permutations [num_stages, len(orders)]."""
+  sample = gs.grid_sample(coord, grid_size, sample_seed)
+  grid = sample.grid_coord
+  stages = []
+  for s, permutation in enumerate(np.asarray(permutations)):
+    stage, grid = _stage(grid, permutation, orders, patch_size, s == len(permutations) - 1)
+    stages.append(stage)
+  return CloudStructure(sample, stages)
+
+
+def stage_caps(level0_cap: int, patch_size: int = PATCH_SIZE,
+               ratios: tuple[float, ...] = STAGE_RATIOS) -> tuple[int, ...]:
+  return tuple(max(patch_size, -(-int(np.ceil(r * level0_cap)) // patch_size) * patch_size)
+               for r in ratios)
+
+
+def choose_bucket(structure: CloudStructure, buckets: tuple[int, ...] = BUCKETS,
+                  patch_size: int = PATCH_SIZE) -> tuple[int, ...]:
+  """The smallest bucket whose every stage cap holds the cloud; ValueError if none does."""
+  sizes = [s.size for s in structure.stages]
+  for cap in buckets:
+    caps = stage_caps(cap, patch_size, STAGE_RATIOS[:len(sizes)])
+    if all(n <= c for n, c in zip(sizes, caps)):
+      return caps
+  raise ValueError(f"cloud with stage sizes {sizes} exceeds the largest bucket "
+                   f"{stage_caps(buckets[-1], patch_size)}: raise the grid size or subsample")
+
+
+def pad_structure(structure: CloudStructure, caps: tuple[int, ...], raw_cap: int,
+                  patch_size: int = PATCH_SIZE) -> dict[str, np.ndarray]:
+  """Static-shape int32 tables (keys below, s = stage) for caps N_s and `raw_cap` raw points.
+
+  valid_s [N_s] bool; neighbours_s [N_s, 27] (sentinel N_s); gather_s [4, P_s, K] (sentinel
+  N_s), key_valid_s [4, P_s, K]; unpatch_s [4, N_s] (0 on padded rows); cluster_s [N_s]
+  (-1 on padded rows, for s < last); size_s []; raw_to_voxel [raw_cap] (sentinel N_0);
+  voxel_index [N_0] raw point kept per voxel (-1 padded).
+  """
+  out: dict[str, np.ndarray] = {}
+  for s, (stage, cap) in enumerate(zip(structure.stages, caps)):
+    n = stage.size
+    if n > cap:
+      raise ValueError(f"stage {s} has {n} points, more than its cap {cap}")
+    resentinel = lambda t: np.where(t == n, cap, t)  # an empty entry points at the zero row
+    p = -(-cap // patch_size)
+    gather = np.full((len(stage.order), p, patch_size), cap, np.int64)
+    key_valid = np.zeros((len(stage.order), p, patch_size), bool)
+    gather[:, :stage.gather.shape[1]] = resentinel(stage.gather)
+    key_valid[:, :stage.gather.shape[1]] = stage.key_valid
+    unpatch = np.zeros((len(stage.order), cap), np.int64)
+    unpatch[:, :n] = stage.unpatch
+    neighbours = np.full((cap, tables.NUM_NEIGHBOURS), cap, np.int64)
+    neighbours[:n] = resentinel(stage.neighbours)
+    out |= {f"valid_{s}": np.arange(cap) < n, f"neighbours_{s}": neighbours,
+            f"gather_{s}": gather, f"key_valid_{s}": key_valid, f"unpatch_{s}": unpatch,
+            f"size_{s}": np.asarray(n)}
+    if stage.cluster is not None:
+      out[f"cluster_{s}"] = np.concatenate([stage.cluster, np.full(cap - n, -1)])
+  sample = structure.sample
+  if len(sample.inverse) > raw_cap:
+    raise ValueError(f"{len(sample.inverse)} raw points exceed raw_cap {raw_cap}")
+  out["raw_to_voxel"] = np.concatenate([sample.inverse,
+                                        np.full(raw_cap - len(sample.inverse), caps[0])])
+  out["voxel_index"] = np.concatenate([sample.index, np.full(caps[0] - len(sample.index), -1)])
+  return {k: v.astype(np.int32) if v.dtype.kind in "iu" else v for k, v in out.items()}
+
+
+def stack_padded(clouds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+  """Batch padded structures of the same caps along a leading axis."""
+  keys = clouds[0].keys()
+  for c in clouds[1:]:
+    if c.keys() != keys or any(c[k].shape != clouds[0][k].shape for k in keys):
+      raise ValueError("clouds padded to different caps cannot be batched; pad to one bucket")
+  return {k: np.stack([c[k] for c in clouds]) for k in keys}
