@@ -42,15 +42,17 @@ def hilbert_code(grid_coord: np.ndarray, depth: int) -> np.ndarray:
   """Hilbert codes [N] (int64) of non-negative grid coordinates [N, 3] on `depth` bits per axis."""
   x = [np.asarray(grid_coord[:, d], np.int64) & ((1 << depth) - 1) for d in range(3)]
   # Skilling's axes-to-transpose, bit planes from the most significant down.
+  # Branch-free: with on = bit of axis d in {0, 1}, -on is all ones where set and on - 1 where not.
   for b in range(depth):
     bit = depth - 1 - b
     lower = np.int64((1 << bit) - 1)
     for d in range(3):
-      on = ((x[d] >> bit) & 1).astype(bool)
-      x[0] = np.where(on, x[0] ^ lower, x[0])
-      flip = np.where(on, 0, (x[0] ^ x[d]) & lower)
-      x[d] ^= flip
-      x[0] ^= flip
+      on = (x[d] >> bit) & 1
+      x[0] ^= -on & lower  # set: invert the lower bits of axis 0
+      if d:
+        flip = (x[0] ^ x[d]) & lower & (on - 1)  # clear: exchange lower bits of axes 0 and d
+        x[d] ^= flip
+        x[0] ^= flip
   # Interleave to one Gray code, most significant (bit plane, axis) first, then Gray -> binary.
   gray = np.zeros(len(x[0]), np.uint64)
   for b in range(depth):

@@ -32,32 +32,44 @@ def patch_tables(order: np.ndarray, patch_size: int) -> tuple[np.ndarray, np.nda
   return gather.astype(np.int64), key_valid, unpatch
 
 
+def _linear_key(grid_coord: np.ndarray) -> tuple[np.ndarray, int]:
+  """key = x << 2b | y << b | z with b bits per axis: numeric order = lexicographic (x, y, z)."""
+  bits = int(np.max(grid_coord, initial=0) + 1).bit_length()
+  g = np.asarray(grid_coord, np.int64)
+  return (g[:, 0] << (2 * bits)) | (g[:, 1] << bits) | g[:, 2], bits
+
+
 def neighbour_table(grid_coord: np.ndarray) -> np.ndarray:
   """[n, 27] row of the voxel at each offset d in {-1, 0, 1}^3, or n where there is none.
 
   Offset index k = 9 (dx + 1) + 3 (dy + 1) + (dz + 1): spconv's [Cout, kx, ky, kz, Cin] kernel
   flattened in that order (submanifold cross-correlation, out[p] = sum_d W[d] in[p + d]).
+  The key is linear in the coordinates (shifted by +1 so no offset leaves its bit field), so the
+  queries of one offset are the sorted keys plus a constant; the relation is symmetric, so 13
+  searches fill all 26 off-centre columns.
   """
-  g = np.asarray(grid_coord, np.int64) + 1  # >= 1, so every neighbour coordinate is >= 0
-  bits = int(g.max(initial=0) + 1).bit_length()
-  key = lambda c: (c[:, 0] << (2 * bits)) | (c[:, 1] << bits) | c[:, 2]
-  keys = key(g)
+  n = len(grid_coord)
+  keys, bits = _linear_key(np.asarray(grid_coord, np.int64) + 1)
   sort = np.argsort(keys)
   sorted_keys = keys[sort]
-  n = len(g)
   table = np.full((n, NUM_NEIGHBOURS), n, np.int64)
+  table[:, 13] = np.arange(n)
   offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
-  for k, d in enumerate(offsets):
-    q = key(g + d)
+  for k in range(14, NUM_NEIGHBOURS):  # the positive half; k and 26 - k are opposite offsets
+    dx, dy, dz = offsets[k]
+    q = sorted_keys + ((dx << (2 * bits)) + (dy << bits) + dz)
     pos = np.minimum(np.searchsorted(sorted_keys, q), n - 1)
     hit = sorted_keys[pos] == q
-    table[hit, k] = sort[pos[hit]]
+    src, dst = sort[hit], sort[pos[hit]]
+    table[src, k] = dst
+    table[dst, NUM_NEIGHBOURS - 1 - k] = src
   return table
 
 
 def grid_pool(grid_coord: np.ndarray, stride: int = 2) -> tuple[np.ndarray, np.ndarray]:
   """Sonata's GridPooling structure: coarse voxels (grid // stride) in lexicographic (x, y, z)
   order [m, 3] (torch.unique(dim=0, sorted=True)) and the child id of every point [n]."""
-  coarse, cluster = np.unique(np.asarray(grid_coord, np.int64) // stride, axis=0,
-                              return_inverse=True)
-  return coarse, cluster.reshape(-1).astype(np.int64)
+  coarse = np.asarray(grid_coord, np.int64) // stride
+  keys, _ = _linear_key(coarse)
+  _, first, cluster = np.unique(keys, return_index=True, return_inverse=True)
+  return coarse[first], cluster.reshape(-1).astype(np.int64)
