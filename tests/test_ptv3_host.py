@@ -180,3 +180,17 @@ def test_structure_build_pad_and_batch(n):
   if sizes[0] > 256:
     with pytest.raises(ValueError, match="exceeds the largest bucket"):
       st.choose_bucket(s, buckets=(256,), patch_size=256)
+
+
+def test_sonata_features_and_normals():
+  from drs_vpt_jax.models.ptv3_host import features
+  rng = np.random.default_rng(5)
+  plane = np.concatenate([rng.uniform(-5, 5, (2000, 2)), np.full((2000, 1), 2.0)], 1)  # z = 2
+  normals = features.estimate_normals(plane, sensor_origin=(0, 0, 0))
+  np.testing.assert_allclose(normals, np.tile([0, 0, -1], (2000, 1)), atol=1e-3)  # faces sensor
+  feat, log_scale = features.sonata_features(plane, normals)
+  assert feat.shape == (2000, 9) and np.all(feat[:, 3:6] == 0)
+  assert log_scale == pytest.approx(np.log(features.scene_scale(plane)))
+  np.testing.assert_allclose(feat[:, 2], 0.0, atol=1e-7)  # z minimum shifted to 0
+  with pytest.raises(ValueError, match="scene scale is zero"):
+    features.scene_scale(np.ones((4, 3)))
