@@ -1,0 +1,117 @@
+r"""Sonata/PTv3 on this machine: host structure time and encoder forward; prints JSON.
+
+  python benchmarks/ptv3.py [--sizes 5000,20000,50000,100000] [--reps 3]
+
+Host structure (grid sampling, 4 serializations, patch, neighbour and pooling tables for all 5
+stages, then padding) on one core: the shared KITTI sweep (~115k points) at a 10 cm grid, and
+room-like surface clouds (a 10 x 8 x 3 m box) of K points at a 2 cm grid (nearly one point per
+voxel). Encoder forward (full Sonata config, random weights, float32, all cores) on the same
+clouds, each in a fresh process so peak RSS is per size; the growth exponent is the slope of
+log(time) against log(voxels). Also the 5,750-voxel case the PyTorch reference was timed on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "realdata",
+                     "kitti_object", "training", "velodyne", "000000.bin")
+
+
+def room(num_points: int, seed: int = 0) -> np.ndarray:
+  rng = np.random.default_rng(seed)
+  size = np.array([10.0, 8.0, 3.0])
+  area = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
+  axis = rng.choice(3, num_points, p=np.repeat(area, 1) / area.sum())
+  p = rng.uniform(0, 1, (num_points, 3)) * size
+  p[np.arange(num_points), axis] = rng.integers(0, 2, num_points) * size[axis]
+  return p
+
+
+def _median_s(fn, reps: int) -> float:
+  times = []
+  for _ in range(reps):
+    start = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - start)
+  return float(np.median(times))
+
+
+def host(coord: np.ndarray, grid: float, reps: int) -> dict:
+  from drs_vpt_jax.models.ptv3_host import structure as st
+  perms = st.order_permutations(0)
+  build = lambda: st.build_structure(coord, grid, perms)
+  s = build()
+  caps = st.choose_bucket(s)
+  seconds = _median_s(lambda: st.pad_structure(build(), caps, len(coord)), reps)
+  return {"raw_points": len(coord), "voxels": s.stages[0].size,
+          "stage_sizes": [x.size for x in s.stages], "caps": list(caps), "host_s": seconds}
+
+
+def encoder_worker(num_points: int, reps: int) -> dict:
+  import jax
+  import jax.numpy as jnp
+  from drs_vpt_jax.models import ptv3
+  from drs_vpt_jax.models.ptv3_host import structure as st
+  coord = room(num_points)
+  s = st.build_structure(coord, 0.02, st.order_permutations(0))
+  caps = st.choose_bucket(s)
+  padded = jax.tree.map(jnp.asarray, st.pad_structure(s, caps, len(coord)))
+  feat = jnp.zeros((caps[0], 9)).at[:s.stages[0].size].set(
+      jnp.asarray(np.random.default_rng(0).normal(size=(s.stages[0].size, 9)), jnp.float32))
+  model = ptv3.Sonata()
+  params = jax.jit(model.init)(jax.random.key(0), feat, padded)["params"]
+  fwd = jax.jit(lambda p, f, t: model.apply({"params": p}, f, t)[0])
+  start = time.perf_counter()
+  fwd(params, feat, padded).block_until_ready()
+  first = time.perf_counter() - start
+  seconds = _median_s(lambda: fwd(params, feat, padded).block_until_ready(), reps)
+  return {"raw_points": num_points, "voxels": s.stages[0].size, "caps": list(caps),
+          "forward_s": seconds, "first_call_s": first,
+          "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--sizes", default="5750,20000,50000,100000")
+  parser.add_argument("--reps", type=int, default=3)
+  parser.add_argument("--worker", type=int, default=0, help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  if args.worker:
+    print(json.dumps(encoder_worker(args.worker, args.reps)))
+    return
+  sizes = [int(x) for x in args.sizes.split(",")]
+  os.sched_setaffinity(0, {0})  # host structure on one core
+  host_rows = [host(room(n), 0.02, args.reps) | {"cloud": f"room {n}"} for n in sizes]
+  if os.path.exists(KITTI):
+    sweep = np.fromfile(KITTI, np.float32).reshape(-1, 4)[:, :3]
+    host_rows.append(host(sweep, 0.10, args.reps) | {"cloud": "KITTI 000000, 10 cm"})
+  os.sched_setaffinity(0, set(range(os.cpu_count())))
+  enc_rows = []
+  for n in sizes:
+    out = subprocess.run([sys.executable, __file__, f"--worker={n}", f"--reps={args.reps}"],
+                         check=True, stdout=subprocess.PIPE, text=True).stdout
+    enc_rows.append(json.loads(out.strip().splitlines()[-1]))
+  v = np.log([r["voxels"] for r in enc_rows])
+  growth = float(np.polyfit(v, np.log([r["forward_s"] for r in enc_rows]), 1)[0]) if len(v) > 1 else None
+  hv = np.log([r["voxels"] for r in host_rows[:len(sizes)]])
+  host_growth = float(np.polyfit(hv, np.log([r["host_s"] for r in host_rows[:len(sizes)]]), 1)[0]) \
+      if len(sizes) > 1 else None
+  print(json.dumps({"benchmark": "ptv3", "date": time.strftime("%Y-%m-%d"),
+                    "machine": f"{platform.processor() or platform.machine()}, "
+                               f"{os.cpu_count()} cores", "host": host_rows,
+                    "host_growth_exponent": host_growth, "encoder": enc_rows,
+                    "encoder_growth_exponent": growth}, indent=1))
+
+
+if __name__ == "__main__":
+  main()
