@@ -4,8 +4,8 @@ r"""Sonata/PTv3 on this machine: host structure time and encoder forward; prints
 
 Host structure (grid sampling, 4 serializations, patch, neighbour and pooling tables for all 5
 stages, then padding) on one core: the shared KITTI sweep (~115k points) at a 10 cm grid, and
-room-like surface clouds (a 10 x 8 x 3 m box) of K points at a 2 cm grid (nearly one point per
-voxel). Encoder forward (full Sonata config, random weights, float32, all cores) on the same
+room-like clouds (the surface of a 10 x 8 x 3 m box, 4 raw points per voxel, the grid chosen for
+about K voxels, so pooling shrinks them about 4x per stage as real dense scans). Encoder forward (full Sonata config, random weights, float32, all cores) on the same
 clouds, each in a fresh process so peak RSS is per size; the growth exponent is the slope of
 log(time) against log(voxels). Also the 5,750-voxel case the PyTorch reference was timed on.
 """
@@ -27,14 +27,18 @@ KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "sh
                      "kitti_object", "training", "velodyne", "000000.bin")
 
 
-def room(num_points: int, seed: int = 0) -> np.ndarray:
+ROOM = np.array([10.0, 8.0, 3.0])
+
+
+def room(num_voxels: int, seed: int = 0) -> tuple[np.ndarray, float]:
+  """A densely sampled box surface (4 points per voxel) and the grid giving ~num_voxels voxels."""
   rng = np.random.default_rng(seed)
-  size = np.array([10.0, 8.0, 3.0])
-  area = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
-  axis = rng.choice(3, num_points, p=np.repeat(area, 1) / area.sum())
-  p = rng.uniform(0, 1, (num_points, 3)) * size
-  p[np.arange(num_points), axis] = rng.integers(0, 2, num_points) * size[axis]
-  return p
+  area = np.array([ROOM[1] * ROOM[2], ROOM[0] * ROOM[2], ROOM[0] * ROOM[1]])
+  n = 4 * num_voxels
+  axis = rng.choice(3, n, p=area / area.sum())
+  p = rng.uniform(0, 1, (n, 3)) * ROOM
+  p[np.arange(n), axis] = rng.integers(0, 2, n) * ROOM[axis]
+  return p, float(np.sqrt(2 * area.sum() / num_voxels))
 
 
 def _median_s(fn, reps: int) -> float:
@@ -62,8 +66,8 @@ def encoder_worker(num_points: int, reps: int) -> dict:
   import jax.numpy as jnp
   from drs_vpt_jax.models import ptv3
   from drs_vpt_jax.models.ptv3_host import structure as st
-  coord = room(num_points)
-  s = st.build_structure(coord, 0.02, st.order_permutations(0))
+  coord, grid = room(num_points)
+  s = st.build_structure(coord, grid, st.order_permutations(0))
   caps = st.choose_bucket(s)
   padded = jax.tree.map(jnp.asarray, st.pad_structure(s, caps, len(coord)))
   feat = jnp.zeros((caps[0], 9)).at[:s.stages[0].size].set(
@@ -91,7 +95,7 @@ def main():
     return
   sizes = [int(x) for x in args.sizes.split(",")]
   os.sched_setaffinity(0, {0})  # host structure on one core
-  host_rows = [host(room(n), 0.02, args.reps) | {"cloud": f"room {n}"} for n in sizes]
+  host_rows = [host(*room(n), args.reps) | {"cloud": f"room ~{n} voxels"} for n in sizes]
   if os.path.exists(KITTI):
     sweep = np.fromfile(KITTI, np.float32).reshape(-1, 4)[:, :3]
     host_rows.append(host(sweep, 0.10, args.reps) | {"cloud": "KITTI 000000, 10 cm"})

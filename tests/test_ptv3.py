@@ -177,3 +177,28 @@ def test_converter_round_trip_and_spconv_kernel_layout():
     np.testing.assert_allclose(ours[p_idx], ref, rtol=1e-4, atol=1e-4)
   with pytest.raises(KeyError, match="enc.enc1.block0.cpe.1.bias"):
     convert_sonata.convert({k: v for k, v in sd.items() if k != "enc.enc1.block0.cpe.1.bias"}, cfg)
+
+
+def test_sonata_cli_reads_config_and_state_dict(tmp_path):
+  torch = pytest.importorskip("torch")
+  from drs_vpt_jax.convert.__main__ import main
+  from drs_vpt_jax.convert.io import load_params
+  sd = _upstream_state(SMALL, np.random.default_rng(3))
+  ckpt = {"config": {"in_channels": 9, "enc_channels": list(SMALL.channels),
+                     "enc_depths": list(SMALL.depths), "enc_num_head": list(SMALL.heads),
+                     "enc_mode": True, "order": ["z", "z-trans", "hilbert", "hilbert-trans"]},
+          "state_dict": {k: torch.from_numpy(v) for k, v in sd.items()}}
+  torch.save(ckpt, tmp_path / "sonata.pth")
+  assert main(["sonata", "--src", str(tmp_path / "sonata.pth"), "--out", str(tmp_path / "out")]) == 0
+  params, meta = load_params(str(tmp_path / "out"))
+  assert meta["config"]["channels"] == list(SMALL.channels)
+  np.testing.assert_array_equal(params["stage_4_block_0"]["fc2"]["bias"], sd["enc.enc4.block0.mlp.0.fc2.bias"])
+
+
+def test_bf16_compute_stays_finite(params):
+  s, padded = _padded(_cloud(9))
+  cfg = ptv3.PTv3Config(**{**SMALL.__dict__, "dtype": jnp.bfloat16})
+  out, _ = jax.jit(lambda p, f, t: ptv3.Sonata(cfg).apply({"params": p}, f, t))(params, _feat(s, 1024), padded)
+  ref, _ = _apply(params, _feat(s, 1024), padded)
+  assert out.dtype == jnp.float32 and np.isfinite(np.asarray(out)).all()
+  assert np.abs(np.asarray(out) - np.asarray(ref)).max() < 0.1 * np.abs(np.asarray(ref)).max()

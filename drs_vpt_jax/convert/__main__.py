@@ -2,6 +2,7 @@ r"""Convert a pretrained checkpoint to Flax params.
 
   python -m drs_vpt_jax.convert dinov2 --src dinov2_vitl14_pretrain.pth --out weights/dinov2_l
   python -m drs_vpt_jax.convert dinov2 --src model.safetensors --out weights/mapanything_enc
+  python -m drs_vpt_jax.convert sonata --src sonata.pth --out weights/sonata
 
 Writes OUT/params.msgpack and OUT/meta.json and prints what was converted.
 """
@@ -22,8 +23,13 @@ def main(argv: list[str] | None = None) -> int:
   p = sub.add_parser("dinov2", help="DINOv2 (torch hub .pth, HF, or MapAnything V1 encoder)")
   p.add_argument("--src", required=True, help=".pth / .pt / .bin / .safetensors")
   p.add_argument("--out", required=True, help="output directory")
+  p = sub.add_parser("sonata", help="Sonata PTv3 encoder (sonata.pth)")
+  p.add_argument("--src", required=True, help="sonata.pth (or a state dict .pth/.safetensors)")
+  p.add_argument("--out", required=True, help="output directory")
   args = parser.parse_args(argv)
   try:
+    if args.model == "sonata":
+      return _sonata(args)
     params, report = dinov2.convert(load_state_dict(args.src))
   except (FileNotFoundError, KeyError, ValueError, ImportError) as e:
     print(f"error: {e}", file=sys.stderr)
@@ -37,6 +43,27 @@ def main(argv: list[str] | None = None) -> int:
         f"{'SwiGLU' if c.swiglu else 'GELU'} MLP {c.mlp_hidden}: {report.num_params:,} params "
         f"from the {report.layout} layout (dropped: {', '.join(report.dropped) or 'none'}; "
         f"{report.outside_scope} tensors outside the encoder left alone) -> {path}")
+  return 0
+
+
+def _sonata(args) -> int:
+  from drs_vpt_jax.convert import sonata  # noqa: PLC0415 (imports the encoder)
+  from drs_vpt_jax.models.ptv3 import PTv3Config  # noqa: PLC0415
+  config = PTv3Config()
+  if args.src.endswith((".pth", ".pt")):  # sonata.pth carries its constructor kwargs
+    import torch  # noqa: PLC0415
+    upstream = torch.load(args.src, map_location="cpu", weights_only=True).get("config")
+    if isinstance(upstream, dict):
+      config = sonata.config_from_checkpoint(upstream)
+  params, count = sonata.convert(load_state_dict(args.src), config)
+  import numpy as np  # noqa: PLC0415
+  config_json = dataclasses.asdict(config) | {"dtype": np.dtype(config.dtype).name}
+  meta = {"model": "sonata", "source": args.src, "config": config_json,
+          "num_converted": count, "dropped": ["embedding.mask_token"],
+          "new": ["/".join(p) for p in sonata.NEW_PARAMS]}
+  path = save_params(args.out, params, meta)
+  print(f"Sonata: {count:,} params converted (mask_token dropped; out_proj "
+        f"{config.upcast_channels}->{config.out_dim} initialised) -> {path}")
   return 0
 
 

@@ -12,6 +12,8 @@ drop the normals), which is how SpatialLM adapted Sonata.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +58,18 @@ def _rules(config: PTv3Config) -> dict[tuple[str, ...], tuple[str, callable]]:
       dense(b + ("fc1",), src + "mlp.0.fc1")
       dense(b + ("fc2",), src + "mlp.0.fc2")
   return rules
+
+
+def config_from_checkpoint(upstream: dict, base: PTv3Config = PTv3Config()) -> PTv3Config:
+  """PTv3Config from a sonata.pth "config" entry (PointTransformerV3 constructor kwargs)."""
+  if upstream.get("enc_mode") is False:
+    raise ValueError("checkpoint has a decoder (enc_mode=False); only the encoder is supported")
+  pick = lambda key, default: tuple(upstream[key]) if key in upstream else default
+  return dataclasses.replace(base, in_channels=int(upstream.get("in_channels", base.in_channels)),
+                             channels=pick("enc_channels", base.channels),
+                             depths=pick("enc_depths", base.depths),
+                             heads=pick("enc_num_head", base.heads),
+                             drop_path=float(upstream.get("drop_path", base.drop_path)))
 
 
 def convert(state_dict: dict[str, np.ndarray], config: PTv3Config = PTv3Config(),

@@ -23,17 +23,19 @@ from drs_vpt_jax.models.ptv3_host import serialization, tables
 
 NUM_STAGES = 5
 PATCH_SIZE = 1024
-# Level-0 row caps; stage s gets round_up(ratio_s * cap, PATCH_SIZE). A cloud that overflows any
-# stage moves to the next bucket. Sparse LiDAR shrinks slowly under pooling: the shared KITTI
-# sweep keeps 1 / .83 / .55 / .28 / .12 of its voxels per stage at a 1.9 cm grid and
-# 1 / .47 / .19 / .07 / .03 at 10 cm; dense surfaces shrink about 4x per stage.
+# Row caps. Level 0 takes one of BUCKETS; every later stage the smallest multiple of the patch
+# size in CAP_STEPS that holds it (and no more than the stage before). Pooling shrinks dense
+# surfaces about 4x per stage but sparse LiDAR much less (the shared KITTI sweep keeps
+# 1 / .47 / .19 / .07 / .03 of its voxels per stage at 10 cm, 1 / .83 / .55 / .28 / .12 at
+# 1.9 cm), so fixed ratios would either overflow or waste most of the compute.
 BUCKETS = (8192, 16384, 32768, 65536, 131072)
-STAGE_RATIOS = (1.0, 0.85, 0.6, 0.35, 0.15)
+CAP_STEPS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128)
 
 
 @dataclasses.dataclass
 class Stage:
   grid_coord: np.ndarray  # [n, 3]
+  coord: np.ndarray  # [n, 3] float: the kept point (stage 0), else the mean of its children
   depth: int  # serialization depth (adaptive)
   order: np.ndarray  # [4, n] point at each curve position, in the stage's permuted slot order
   gather: np.ndarray  # [4, P, K] point per patch slot (n = empty)
@@ -60,17 +62,23 @@ def order_permutations(seed: int | np.random.Generator, num_stages: int = NUM_ST
   return np.stack([rng.permutation(num_orders) for _ in range(num_stages)])
 
 
-def _stage(grid_coord: np.ndarray, permutation: np.ndarray, orders: tuple[str, ...],
-           patch_size: int, last: bool) -> tuple[Stage, np.ndarray | None]:
+def _stage(grid_coord: np.ndarray, coord: np.ndarray, permutation: np.ndarray,
+           orders: tuple[str, ...], patch_size: int, last: bool
+           ) -> tuple[Stage, np.ndarray | None, np.ndarray | None]:
   depth = serialization.adaptive_depth(grid_coord)
   _, order, _ = serialization.serialize(grid_coord, orders, depth=depth)
   order = order[permutation]
   patches = [tables.patch_tables(o, patch_size) for o in order]
-  coarse, cluster = (None, None) if last else tables.grid_pool(grid_coord)
-  stage = Stage(grid_coord, depth, order, np.stack([p[0] for p in patches]),
+  coarse, cluster, coarse_coord = None, None, None
+  if not last:
+    coarse, cluster = tables.grid_pool(grid_coord)
+    counts = np.bincount(cluster, minlength=len(coarse))[:, None]
+    coarse_coord = np.stack([np.bincount(cluster, coord[:, a], len(coarse)) for a in range(3)],
+                            1) / counts
+  stage = Stage(grid_coord, coord, depth, order, np.stack([p[0] for p in patches]),
                 np.stack([p[1] for p in patches]), np.stack([p[2] for p in patches]),
                 tables.neighbour_table(grid_coord), cluster)
-  return stage, coarse
+  return stage, coarse, coarse_coord
 
 
 def build_structure(coord: np.ndarray, grid_size: float, permutations: np.ndarray,
@@ -79,37 +87,36 @@ def build_structure(coord: np.ndarray, grid_size: float, permutations: np.ndarra
                     patch_size: int = PATCH_SIZE) -> CloudStructure:
   """All stages of one raw scan coord [N, 3]; permutations [num_stages, len(orders)]."""
   sample = gs.grid_sample(coord, grid_size, sample_seed)
-  grid = sample.grid_coord
+  grid, points = sample.grid_coord, np.asarray(coord, np.float64)[sample.index]
   stages = []
   for s, permutation in enumerate(np.asarray(permutations)):
-    stage, grid = _stage(grid, permutation, orders, patch_size, s == len(permutations) - 1)
+    stage, grid, points = _stage(grid, points, permutation, orders, patch_size,
+                                 s == len(permutations) - 1)
     stages.append(stage)
   return CloudStructure(sample, stages)
 
 
-def stage_caps(level0_cap: int, patch_size: int = PATCH_SIZE,
-               ratios: tuple[float, ...] = STAGE_RATIOS) -> tuple[int, ...]:
-  return tuple(max(patch_size, -(-int(np.ceil(r * level0_cap)) // patch_size) * patch_size)
-               for r in ratios)
-
-
 def choose_bucket(structure: CloudStructure, buckets: tuple[int, ...] = BUCKETS,
                   patch_size: int = PATCH_SIZE) -> tuple[int, ...]:
-  """The smallest bucket whose every stage cap holds the cloud; ValueError if none does."""
+  """Static row caps per stage; ValueError if level 0 exceeds the largest bucket."""
   sizes = [s.size for s in structure.stages]
-  for cap in buckets:
-    caps = stage_caps(cap, patch_size, STAGE_RATIOS[:len(sizes)])
-    if all(n <= c for n, c in zip(sizes, caps)):
-      return caps
-  raise ValueError(f"cloud with stage sizes {sizes} exceeds the largest bucket "
-                   f"{stage_caps(buckets[-1], patch_size)}: raise the grid size or subsample")
+  level0 = next((b for b in buckets if b >= sizes[0]), None)
+  if level0 is None:
+    raise ValueError(f"cloud with {sizes[0]} voxels exceeds the largest bucket {buckets[-1]}: "
+                     "raise the grid size or subsample")
+  caps = [level0]
+  for n in sizes[1:]:
+    step = next((m * patch_size for m in CAP_STEPS if m * patch_size >= n), None)
+    caps.append(min(caps[-1], step if step is not None else -(-n // patch_size) * patch_size))
+  return tuple(caps)
 
 
 def pad_structure(structure: CloudStructure, caps: tuple[int, ...], raw_cap: int,
                   patch_size: int = PATCH_SIZE) -> dict[str, np.ndarray]:
   """Static-shape int32 tables (keys below, s = stage) for caps N_s and `raw_cap` raw points.
 
-  valid_s [N_s] bool; neighbours_s [N_s, 27] (sentinel N_s); gather_s [4, P_s, K] (sentinel
+  valid_s [N_s] bool; coord_s [N_s, 3] float32 (Sonata's segment-mean coordinates, 0 padded);
+  neighbours_s [N_s, 27] (sentinel N_s); gather_s [4, P_s, K] (sentinel
   N_s), key_valid_s [4, P_s, K]; unpatch_s [4, N_s] (0 on padded rows); cluster_s [N_s]
   (-1 on padded rows, for s < last); size_s []; raw_to_voxel [raw_cap] (sentinel N_0);
   voxel_index [N_0] raw point kept per voxel (-1 padded).
@@ -129,7 +136,9 @@ def pad_structure(structure: CloudStructure, caps: tuple[int, ...], raw_cap: int
     unpatch[:, :n] = stage.unpatch
     neighbours = np.full((cap, tables.NUM_NEIGHBOURS), cap, np.int64)
     neighbours[:n] = resentinel(stage.neighbours)
-    out |= {f"valid_{s}": np.arange(cap) < n, f"neighbours_{s}": neighbours,
+    coord = np.zeros((cap, 3), np.float32)
+    coord[:n] = stage.coord
+    out |= {f"valid_{s}": np.arange(cap) < n, f"neighbours_{s}": neighbours, f"coord_{s}": coord,
             f"gather_{s}": gather, f"key_valid_{s}": key_valid, f"unpatch_{s}": unpatch,
             f"size_{s}": np.asarray(n)}
     if stage.cluster is not None:
