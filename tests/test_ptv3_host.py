@@ -177,7 +177,8 @@ def test_structure_build_pad_and_batch(n):
   assert np.all(padded["raw_to_voxel"][len(coord):] == caps[0])
   batch = st.stack_padded([padded, padded])
   assert batch["gather_0"].shape[0] == 2
-  assert all(c % 256 == 0 for c in caps) and list(caps) == sorted(caps, reverse=True)
+  assert all(c % 256 == 0 or (c < 256 and c & (c - 1) == 0) for c in caps)  # steps or 2^k
+  assert list(caps) == sorted(caps, reverse=True)
   assert all(c >= n for c, n in zip(caps, sizes))
   if sizes[0] > 256:
     with pytest.raises(ValueError, match="exceeds the largest bucket"):

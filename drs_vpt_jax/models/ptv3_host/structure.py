@@ -23,13 +23,13 @@ from drs_vpt_jax.models.ptv3_host import serialization, tables
 
 NUM_STAGES = 5
 PATCH_SIZE = 1024
-# Row caps. Level 0 takes one of BUCKETS; every later stage the smallest multiple of the patch
-# size in CAP_STEPS that holds it (and no more than the stage before). Pooling shrinks dense
+# Row caps: every stage takes the smallest multiple of the patch size in CAP_STEPS that holds it
+# (and no more than the stage before); level 0 draws from BUCKETS, the same ladder up to 128K. Pooling shrinks dense
 # surfaces about 4x per stage but sparse LiDAR much less (the shared KITTI sweep keeps
 # 1 / .47 / .19 / .07 / .03 of its voxels per stage at 10 cm, 1 / .83 / .55 / .28 / .12 at
 # 1.9 cm), so fixed ratios would either overflow or waste most of the compute.
-BUCKETS = (8192, 16384, 32768, 65536, 131072)
 CAP_STEPS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128)
+BUCKETS = tuple(m * PATCH_SIZE for m in CAP_STEPS)
 
 
 @dataclasses.dataclass
@@ -96,18 +96,29 @@ def build_structure(coord: np.ndarray, grid_size: float, permutations: np.ndarra
   return CloudStructure(sample, stages)
 
 
+def stage_cap(n: int, patch_size: int = PATCH_SIZE) -> int:
+  """Smallest cap for n rows: a power of two (>= 16) up to the patch size, then CAP_STEPS."""
+  if n <= patch_size:
+    return min(patch_size, max(16, 1 << max(0, n - 1).bit_length()))
+  step = next((m * patch_size for m in CAP_STEPS if m * patch_size >= n), None)
+  return step if step is not None else -(-n // patch_size) * patch_size
+
+
 def choose_bucket(structure: CloudStructure, buckets: tuple[int, ...] = BUCKETS,
                   patch_size: int = PATCH_SIZE) -> tuple[int, ...]:
-  """Static row caps per stage; ValueError if level 0 exceeds the largest bucket."""
+  """Static row caps per stage; ValueError if level 0 exceeds the largest bucket.
+
+  A stage of at most one patch gets a power-of-two cap below the patch size (its single patch
+  is then that short), so the deep stages of a small cloud do not pay for 1024 rows.
+  """
   sizes = [s.size for s in structure.stages]
-  level0 = next((b for b in buckets if b >= sizes[0]), None)
+  level0 = next((b for b in sorted(buckets) if b >= sizes[0]), None)
   if level0 is None:
-    raise ValueError(f"cloud with {sizes[0]} voxels exceeds the largest bucket {buckets[-1]}: "
+    raise ValueError(f"cloud with {sizes[0]} voxels exceeds the largest bucket {max(buckets)}: "
                      "raise the grid size or subsample")
-  caps = [level0]
+  caps = [min(level0, stage_cap(sizes[0], patch_size))]
   for n in sizes[1:]:
-    step = next((m * patch_size for m in CAP_STEPS if m * patch_size >= n), None)
-    caps.append(min(caps[-1], step if step is not None else -(-n // patch_size) * patch_size))
+    caps.append(min(caps[-1], stage_cap(n, patch_size)))
   return tuple(caps)
 
 
@@ -127,11 +138,12 @@ def pad_structure(structure: CloudStructure, caps: tuple[int, ...], raw_cap: int
     if n > cap:
       raise ValueError(f"stage {s} has {n} points, more than its cap {cap}")
     resentinel = lambda t: np.where(t == n, cap, t)  # an empty entry points at the zero row
-    p = -(-cap // patch_size)
-    gather = np.full((len(stage.order), p, patch_size), cap, np.int64)
-    key_valid = np.zeros((len(stage.order), p, patch_size), bool)
-    gather[:, :stage.gather.shape[1]] = resentinel(stage.gather)
-    key_valid[:, :stage.gather.shape[1]] = stage.key_valid
+    k = min(patch_size, cap)  # a cap below the patch size means one patch of `cap` slots
+    p = -(-cap // k)
+    gather = np.full((len(stage.order), p, k), cap, np.int64)
+    key_valid = np.zeros((len(stage.order), p, k), bool)
+    gather[:, :stage.gather.shape[1]] = resentinel(stage.gather[:, :, :k])
+    key_valid[:, :stage.gather.shape[1]] = stage.key_valid[:, :, :k]
     unpatch = np.zeros((len(stage.order), cap), np.int64)
     unpatch[:, :n] = stage.unpatch
     neighbours = np.full((cap, tables.NUM_NEIGHBOURS), cap, np.int64)
