@@ -7,7 +7,8 @@ stages, then padding) on one core: the shared KITTI sweep (~115k points) at a 10
 room-like clouds (the surface of a 10 x 8 x 3 m box, 4 raw points per voxel, the grid chosen for
 about K voxels, so pooling shrinks them about 4x per stage as real dense scans). Encoder forward (full Sonata config, random weights, float32, all cores) on the same
 clouds, each in a fresh process so peak RSS is per size; the growth exponent is the slope of
-log(time) against log(voxels). Also the 5,750-voxel case the PyTorch reference was timed on.
+log(time) against log(voxels). The first size (default 5,750 raw -> ~5.5k voxels, the size the
+PyTorch reference was timed at) is also run on one thread.
 """
 
 from __future__ import annotations
@@ -100,11 +101,17 @@ def main():
     sweep = np.fromfile(KITTI, np.float32).reshape(-1, 4)[:, :3]
     host_rows.append(host(sweep, 0.10, args.reps) | {"cloud": "KITTI 000000, 10 cm"})
   os.sched_setaffinity(0, set(range(os.cpu_count())))
-  enc_rows = []
-  for n in sizes:
-    out = subprocess.run([sys.executable, __file__, f"--worker={n}", f"--reps={args.reps}"],
-                         check=True, stdout=subprocess.PIPE, text=True).stdout
-    enc_rows.append(json.loads(out.strip().splitlines()[-1]))
+  def worker(n, single_thread=False):
+    cmd = [sys.executable, __file__, f"--worker={n}", f"--reps={args.reps}"]
+    env = dict(os.environ)
+    if single_thread:
+      cmd = ["taskset", "-c", "0"] + cmd
+      env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True, env=env).stdout
+    return json.loads(out.strip().splitlines()[-1]) | {"threads": 1 if single_thread else os.cpu_count()}
+
+  enc_rows = [worker(n) for n in sizes]
+  single = worker(sizes[0], single_thread=True)
   v = np.log([r["voxels"] for r in enc_rows])
   growth = float(np.polyfit(v, np.log([r["forward_s"] for r in enc_rows]), 1)[0]) if len(v) > 1 else None
   hv = np.log([r["voxels"] for r in host_rows[:len(sizes)]])
@@ -114,6 +121,7 @@ def main():
                     "machine": f"{platform.processor() or platform.machine()}, "
                                f"{os.cpu_count()} cores", "host": host_rows,
                     "host_growth_exponent": host_growth, "encoder": enc_rows,
+                    "encoder_single_thread": single,
                     "encoder_growth_exponent": growth}, indent=1))
 
 

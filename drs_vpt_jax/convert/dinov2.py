@@ -18,6 +18,7 @@ import dataclasses
 import re
 from typing import Callable
 
+from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,11 +166,5 @@ def convert(tensors: dict[str, np.ndarray], config: ViTConfig | None = None
   unfilled = sorted("/".join(p) for p in set(shapes) - set(flat))
   if unfilled:
     raise KeyError(f"Flax params not filled: {unfilled}")
-  params: dict = {}
-  for path, value in flat.items():
-    node = params
-    for k in path[:-1]:
-      node = node.setdefault(k, {})
-    node[path[-1]] = value
   num = sum(v.size for v in flat.values())
-  return params, Report(layout, config, num, accountant.dropped, outside)
+  return traverse_util.unflatten_dict(flat), Report(layout, config, num, accountant.dropped, outside)

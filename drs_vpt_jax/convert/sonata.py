@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,13 +99,7 @@ def convert(state_dict: dict[str, np.ndarray], config: PTv3Config = PTv3Config()
   unfilled = sorted("/".join(p) for p in set(flat) - set(out) - set(NEW_PARAMS))
   if unfilled:
     raise KeyError(f"Flax params not filled: {unfilled}")
-  params: dict = {}
-  for path in flat:
-    node = params
-    for k in path[:-1]:
-      node = node.setdefault(k, {})
-    node[path[-1]] = out.get(path, flat[path])
-  return params, count
+  return traverse_util.unflatten_dict({path: out.get(path, v) for path, v in flat.items()}), count
 
 
 def _init(config: PTv3Config) -> dict:
