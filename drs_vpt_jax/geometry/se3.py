@@ -79,10 +79,10 @@ def so3_log(R: Array) -> Array:
   w = vee(R)
   sin_sq = jnp.sum(w * w, -1)
   small = sin_sq < _SMALL_ANGLE**2
-  safe_sin = jnp.sqrt(jnp.where(small, 1.0, sin_sq))
+  sin_t = jnp.sqrt(sin_sq + 1e-30)  # the offset keeps the gradient finite at sin = 0
+  safe_sin = jnp.where(small, 1.0, sin_t)
   cos_t = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1) - 1.0)
-  theta = jnp.arctan2(jnp.where(small, jnp.sqrt(jnp.where(small, sin_sq, 1.0) + 1e-30), safe_sin),
-                      cos_t)
+  theta = jnp.arctan2(sin_t, cos_t)
 
   # Branch 1 (cos >= 0): omega = theta / sin(theta) * w, Taylor series near zero.
   factor = jnp.where(small, 1.0 + sin_sq / 6 + 3 * sin_sq**2 / 40,  # asin(s)/s

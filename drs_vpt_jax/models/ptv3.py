@@ -9,7 +9,7 @@ grid pooling (stage > 0), then blocks of
 with LayerNorm eps 1e-5 everywhere (Sonata's). Padded rows are set to exactly zero after the
 stem, every pooling and every block, so they can never leak into valid rows or become NaN.
 The per-point output at every level-0 voxel concatenates all stages through the pooling maps
-("1232": 48 + 96 + 192 + 384 + 512 channels, Pointcept's probing convention, which keeps
+("1232": 48 + 96 + 192 + 384 + 512 channels, the linear-probing convention upstream, which keeps
 per-voxel detail; "1088" is Sonata's README variant, stages 2-4 copied down from stage 2), and
 a new Dense maps it to the model width (1024 in the paper).
 """
