@@ -285,3 +285,12 @@ def test_swiglu_model_matches_hf_transformers():
   model = _randomize(transformers.Dinov2Model(cfg))
   got, ref, report = _run_both(model, 0, config=ViTConfig(64, 2, 4, 176, swiglu=True))
   assert _rel_err(got, ref) <= 1e-4
+
+
+def test_bf16_compute_is_close_to_float32():
+  config = ViTConfig(64, 2, 4, 256)
+  images = jnp.asarray(np.random.default_rng(0).normal(size=(1, 56, 42, 3)), jnp.float32)
+  params = DinoV2(config).init(jax.random.key(0), images)["params"]
+  ref, _ = DinoV2(config).apply({"params": params}, images)
+  got, _ = DinoV2(config, dtype=jnp.bfloat16).apply({"params": params}, images)
+  assert got.dtype == jnp.float32 and _rel_err(got, ref) < 0.05

@@ -63,57 +63,64 @@ def normalize(images_uint8: jax.Array) -> jax.Array:
 
 
 def _layer_norm(name: str) -> nn.LayerNorm:
-  return nn.LayerNorm(epsilon=1e-6, use_fast_variance=False, name=name)
+  return nn.LayerNorm(epsilon=1e-6, use_fast_variance=False, dtype=jnp.float32, name=name)
 
 
 class Attention(nn.Module):
   heads: int
   query_block: int = 256
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     b, n, c = x.shape
-    qkv = nn.Dense(3 * c, name="qkv")(x).reshape(b, n, 3, self.heads, c // self.heads)
+    qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(x).reshape(b, n, 3, self.heads, -1)
     out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2],
                                 query_block=self.query_block)
-    return nn.Dense(c, name="proj")(out.reshape(b, n, c))
+    return nn.Dense(c, dtype=self.dtype, name="proj")(out.reshape(b, n, c))
 
 
 class Mlp(nn.Module):
   hidden: int
   swiglu: bool = False
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     c = x.shape[-1]
+    dense = lambda n, name: nn.Dense(n, dtype=self.dtype, name=name)
     if self.swiglu:  # DINOv2's SwiGLUFFNFused: w12 -> silu(x1) * x2 -> w3
-      x1, x2 = jnp.split(nn.Dense(2 * self.hidden, name="w12")(x), 2, axis=-1)
-      return nn.Dense(c, name="w3")(nn.silu(x1) * x2)
-    h = nn.gelu(nn.Dense(self.hidden, name="fc1")(x), approximate=False)
-    return nn.Dense(c, name="fc2")(h)
+      x1, x2 = jnp.split(dense(2 * self.hidden, "w12")(x), 2, axis=-1)
+      return dense(c, "w3")(nn.silu(x1) * x2)
+    return dense(c, "fc2")(nn.gelu(dense(self.hidden, "fc1")(x), approximate=False))
 
 
 class Block(nn.Module):
   config: ViTConfig
   query_block: int = 256
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     c = self.config
     gamma = lambda name: self.param(name, nn.initializers.ones, (c.width,))
-    attn = Attention(c.heads, self.query_block, name="attn")
+    attn = Attention(c.heads, self.query_block, self.dtype, name="attn")
+    mlp = Mlp(c.mlp_hidden, c.swiglu, self.dtype, name="mlp")
     x = x + gamma("ls1") * attn(_layer_norm("norm1")(x))
-    return x + gamma("ls2") * Mlp(c.mlp_hidden, c.swiglu, name="mlp")(_layer_norm("norm2")(x))
+    return (x + gamma("ls2") * mlp(_layer_norm("norm2")(x))).astype(jnp.float32)
 
 
 class DinoV2(nn.Module):
   """DINOv2 encoder. `frozen` stops gradients at its output (DRS-VPT keeps it fixed).
 
   query_block: queries per block of the CPU attention path (`models/attention.py`).
+  dtype: compute dtype of the matmuls and attention (bf16 on accelerators, as MapAnything runs
+  the encoder under autocast); params, LayerNorms and the residual stream stay float32.
   """
   config: ViTConfig
   frozen: bool = True
   query_block: int = 256
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, images: jax.Array, layers: Sequence[int] = ()
@@ -136,7 +143,7 @@ class DinoV2(nn.Module):
       x = jnp.concatenate([x[:, :1], jnp.broadcast_to(reg, (b, c.registers, c.width)), x[:, 1:]], 1)
     taps = {}
     for i in range(c.depth):
-      x = Block(c, self.query_block, name=f"blocks_{i}")(x)
+      x = Block(c, self.query_block, self.dtype, name=f"blocks_{i}")(x)
       if i in layers:
         taps[i] = x[:, 1 + c.registers:].reshape(b, h, w, c.width)
     tokens = _layer_norm("norm")(x)[:, 1 + c.registers:].reshape(b, h, w, c.width)
