@@ -192,3 +192,14 @@ def test_initial_pose_scales_translation_and_stops_scale_gradient():
   g_s, g_t = jax.grad(lambda s, t: jnp.sum(align.initial_pose(q, t, s)), argnums=(0, 1))(
       jnp.array(2.5), t)
   assert float(g_s) == 0.0 and np.all(np.asarray(g_t) == 2.5)
+
+
+def test_map_and_vmap_over_the_batch_agree():
+  p = synthetic.make_problem(6, batch=3, num_points=300, dim=8, image_hw=(60, 80))
+  T_init = synthetic.perturb(p.T_gt, 2.0, 0.2, np.random.default_rng(3))
+  outs = [_refine(align.AlignConfig(normalize_features=False, batch_mode=m))(
+      T_init, p.points, p.levels, p.K, p.image_hw) for m in ("map", "vmap")]
+  for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+    np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-5)
+  with pytest.raises(ValueError, match="batch_mode"):
+    align.AlignConfig(batch_mode="pmap").map_over_batch()

@@ -62,8 +62,12 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
   damping: lambda per level, broadcastable to [L, 6] (0 = Gauss-Newton).
   """
   damping = jnp.broadcast_to(jnp.asarray(damping, T_init.dtype), (len(levels), 6))
-  solve = jax.vmap(lambda T, P, level, k, lam: gauss_newton(T, P, level, k, lam, config),
-                   in_axes=(0, 0, 0, 0, None))
+  def solve(T, P, level, k, lam):
+    one = lambda args: gauss_newton(*args, lam, config)
+    if config.map_over_batch():
+      return jax.lax.map(one, (T, P, level, k))
+    return jax.vmap(lambda *args: one(args))(T, P, level, k)
+
   T = T_init
   outputs = []
   for lam, level in zip(damping, levels):
