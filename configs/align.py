@@ -25,8 +25,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       remat=False,
       # Points per block of the normal equations; unset: 1024 on CPU, one block on GPU/TPU.
       chunk_size=ml_collections.config_dict.placeholder(int),
-      # "map" (sequential) or "vmap" over the batch; unset: map on CPU, vmap on GPU/TPU.
-      batch_mode=ml_collections.config_dict.placeholder(str),
+      batch_mode="vmap",  # or "map": sequential, faster on a single-threaded CPU
   )
   c.reprojection_loss = dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10)
   # The synthetic demo problem (drs_vpt_jax/align/demo.py).

@@ -202,4 +202,4 @@ def test_map_and_vmap_over_the_batch_agree():
   for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
     np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-5)
   with pytest.raises(ValueError, match="batch_mode"):
-    align.AlignConfig(batch_mode="pmap").map_over_batch()
+    align.AlignConfig(batch_mode="pmap")

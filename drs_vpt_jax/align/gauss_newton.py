@@ -38,15 +38,14 @@ class AlignConfig:
   # Points per block when accumulating the normal equations (cache blocking). None: 1024 on
   # CPU (linear in N; 1.8x faster at N = 50k, measured), one block on GPU/TPU.
   chunk_size: int | None = None
-  # Batch elements solved with jax.vmap or a sequential lax.map. None: map on CPU (1.6x faster
-  # at batch 8 x 20k points, measured), vmap on GPU/TPU.
-  batch_mode: str | None = None
+  # Batch elements solved with jax.vmap ("vmap") or one after another with lax.map ("map").
+  # On a single-threaded CPU, map is 1.6x faster at batch 8 x 20k points (XLA:CPU's batched
+  # gathers are slow); with 2 threads vmap is 1.1-1.3x faster, as on GPU/TPU (RESULTS.md).
+  batch_mode: str = "vmap"
 
-  def map_over_batch(self) -> bool:
-    mode = self.batch_mode or ("map" if jax.default_backend() == "cpu" else "vmap")
-    if mode not in ("map", "vmap"):
-      raise ValueError(f"batch_mode must be 'map' or 'vmap', got {mode!r}")
-    return mode == "map"
+  def __post_init__(self):
+    if self.batch_mode not in ("map", "vmap"):
+      raise ValueError(f"batch_mode must be 'map' or 'vmap', got {self.batch_mode!r}")
 
   def points_per_chunk(self, num_points: int) -> int:
     chunk = self.chunk_size

@@ -53,6 +53,15 @@ def _l2_normalize(x: Array, eps: float = 1e-6) -> Array:
   return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, -1, keepdims=True), eps * eps))
 
 
+def _solve_batch(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
+                 config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
+  """`gauss_newton` for every batch element, by lax.map or vmap (`AlignConfig.batch_mode`)."""
+  one = lambda args: gauss_newton(*args, damping, config)
+  if config.batch_mode == "map":
+    return jax.lax.map(one, (T, points, level, K))
+  return jax.vmap(lambda *args: one(args))(T, points, level, K)
+
+
 def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Array,
            image_hw: tuple[int, int], config: AlignConfig = AlignConfig(),
            damping: Array | float = 0.0) -> RefineResult:
@@ -62,12 +71,6 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
   damping: lambda per level, broadcastable to [L, 6] (0 = Gauss-Newton).
   """
   damping = jnp.broadcast_to(jnp.asarray(damping, T_init.dtype), (len(levels), 6))
-  def solve(T, P, level, k, lam):
-    one = lambda args: gauss_newton(*args, lam, config)
-    if config.map_over_batch():
-      return jax.lax.map(one, (T, P, level, k))
-    return jax.vmap(lambda *args: one(args))(T, P, level, k)
-
   T = T_init
   outputs = []
   for lam, level in zip(damping, levels):
@@ -75,7 +78,7 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
       level = level._replace(point_features=_l2_normalize(level.point_features),
                              image_features=_l2_normalize(level.image_features))
     K_level = level_intrinsics(K, image_hw, level.image_features.shape[1:3])
-    T, failed, trace = solve(T, points, level, K_level, lam)
+    T, failed, trace = _solve_batch(T, points, level, K_level, lam, config)
     outputs.append((T, failed, trace))
     if config.detach_between_levels:
       T = jax.lax.stop_gradient(T)
