@@ -137,31 +137,37 @@ def pad_structure(structure: CloudStructure, caps: tuple[int, ...], raw_cap: int
     n = stage.size
     if n > cap:
       raise ValueError(f"stage {s} has {n} points, more than its cap {cap}")
-    resentinel = lambda t: np.where(t == n, cap, t)  # an empty entry points at the zero row
     k = min(patch_size, cap)  # a cap below the patch size means one patch of `cap` slots
     p = -(-cap // k)
-    gather = np.full((len(stage.order), p, k), cap, np.int64)
-    key_valid = np.zeros((len(stage.order), p, k), bool)
-    gather[:, :stage.gather.shape[1]] = resentinel(stage.gather[:, :, :k])
-    key_valid[:, :stage.gather.shape[1]] = stage.key_valid[:, :, :k]
-    unpatch = np.zeros((len(stage.order), cap), np.int64)
+    orders = len(stage.order)
+    gather = np.full((orders, p, k), cap, np.int32)
+    key_valid = np.zeros((orders, p, k), bool)
+    used = stage.gather.shape[1]
+    gather[:, :used] = stage.gather[:, :, :k]
+    key_valid[:, :used] = stage.key_valid[:, :, :k]
+    gather[:, :used][~key_valid[:, :used]] = cap  # an empty slot points at the zero row
+    unpatch = np.zeros((orders, cap), np.int32)
     unpatch[:, :n] = stage.unpatch
-    neighbours = np.full((cap, tables.NUM_NEIGHBOURS), cap, np.int64)
-    neighbours[:n] = resentinel(stage.neighbours)
+    neighbours = np.full((cap, tables.NUM_NEIGHBOURS), cap, np.int32)
+    neighbours[:n] = stage.neighbours
+    neighbours[:n][stage.neighbours == n] = cap
     coord = np.zeros((cap, 3), np.float32)
     coord[:n] = stage.coord
     out |= {f"valid_{s}": np.arange(cap) < n, f"neighbours_{s}": neighbours, f"coord_{s}": coord,
             f"gather_{s}": gather, f"key_valid_{s}": key_valid, f"unpatch_{s}": unpatch,
-            f"size_{s}": np.asarray(n)}
+            f"size_{s}": np.asarray(n, np.int32)}
     if stage.cluster is not None:
-      out[f"cluster_{s}"] = np.concatenate([stage.cluster, np.full(cap - n, -1)])
+      cluster = np.full(cap, -1, np.int32)
+      cluster[:n] = stage.cluster
+      out[f"cluster_{s}"] = cluster
   sample = structure.sample
   if len(sample.inverse) > raw_cap:
     raise ValueError(f"{len(sample.inverse)} raw points exceed raw_cap {raw_cap}")
-  out["raw_to_voxel"] = np.concatenate([sample.inverse,
-                                        np.full(raw_cap - len(sample.inverse), caps[0])])
-  out["voxel_index"] = np.concatenate([sample.index, np.full(caps[0] - len(sample.index), -1)])
-  return {k: v.astype(np.int32) if v.dtype.kind in "iu" else v for k, v in out.items()}
+  raw_to_voxel = np.full(raw_cap, caps[0], np.int32)
+  raw_to_voxel[:len(sample.inverse)] = sample.inverse
+  voxel_index = np.full(caps[0], -1, np.int32)
+  voxel_index[:len(sample.index)] = sample.index
+  return out | {"raw_to_voxel": raw_to_voxel, "voxel_index": voxel_index}
 
 
 def stack_padded(clouds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

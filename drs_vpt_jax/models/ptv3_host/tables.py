@@ -40,7 +40,7 @@ def _linear_key(grid_coord: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def neighbour_table(grid_coord: np.ndarray) -> np.ndarray:
-  """[n, 27] row of the voxel at each offset d in {-1, 0, 1}^3, or n where there is none.
+  """[n, 27] int32 row of the voxel at each offset d in {-1, 0, 1}^3, or n where there is none.
 
   Offset index k = 9 (dx + 1) + 3 (dy + 1) + (dz + 1): spconv's [Cout, kx, ky, kz, Cin] kernel
   flattened in that order (submanifold cross-correlation, out[p] = sum_d W[d] in[p + d]).
@@ -52,7 +52,7 @@ def neighbour_table(grid_coord: np.ndarray) -> np.ndarray:
   keys, bits = _linear_key(np.asarray(grid_coord, np.int64) + 1)
   sort = np.argsort(keys)
   sorted_keys = keys[sort]
-  table = np.full((n, NUM_NEIGHBOURS), n, np.int64)
+  table = np.full((n, NUM_NEIGHBOURS), n, np.int32)  # int32: what the device reads
   table[:, 13] = np.arange(n)
   offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
   for k in range(14, NUM_NEIGHBOURS):  # the positive half; k and 26 - k are opposite offsets
