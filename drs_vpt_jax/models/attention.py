@@ -3,8 +3,8 @@
 q, k, v are [B, T, heads, head_dim] (the layout of jax.nn.dot_product_attention); an optional
 key mask [B, S] marks real (True) vs padded (False) keys.
 
-  - GPU/TPU: jax.nn.dot_product_attention (XLA; cuDNN flash is picked by the caller through
-    `implementation="cudnn"` when inputs are bf16/fp16).
+  - GPU/TPU: jax.nn.dot_product_attention with the caller's `implementation` (None lets JAX
+    pick, "xla", or "cudnn" for the fused flash kernel with bf16/fp16 inputs on NVIDIA GPUs).
   - CPU: the same math over blocks of `query_block` queries under lax.map, so each block's
     [heads, block, S] logits stay in cache instead of streaming a [heads, T, S] tensor through
     memory: 2.6x faster than XLA's attention for ViT-S at 518x518 on the 2-core development
@@ -42,9 +42,11 @@ def _blocked(q: Array, k: Array, v: Array, key_mask: Array | None, block: int) -
 
 
 def dot_product_attention(q: Array, k: Array, v: Array, key_mask: Array | None = None,
-                          query_block: int = 256) -> Array:
+                          query_block: int = 256, implementation: str | None = None) -> Array:
   """softmax(q k^T / sqrt(d)) v per head: [B, T, heads, d] -> [B, T, heads, d]."""
-  if jax.default_backend() == "cpu" and q.shape[1] > query_block:
-    return _blocked(q, k, v, key_mask, query_block)
+  if jax.default_backend() == "cpu":
+    if q.shape[1] > query_block:
+      return _blocked(q, k, v, key_mask, query_block)
+    implementation = None
   mask = None if key_mask is None else key_mask[:, None, None, :]
-  return jax.nn.dot_product_attention(q, k, v, mask=mask)
+  return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)

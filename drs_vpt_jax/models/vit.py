@@ -37,6 +37,7 @@ class ViTConfig:
   mlp_hidden: int
   swiglu: bool = False
   registers: int = 0
+  layerscale: bool = True  # ls1/ls2 gammas (DINOv2); MapAnything V1's trunk has none
 
 
 VARIANTS = {
@@ -62,21 +63,25 @@ def normalize(images_uint8: jax.Array) -> jax.Array:
   return (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
 
 
-def _layer_norm(name: str) -> nn.LayerNorm:
+def layer_norm(name: str) -> nn.LayerNorm:
+  """LayerNorm(eps 1e-6) computed in float32, as DINOv2 and MapAnything."""
   return nn.LayerNorm(epsilon=1e-6, use_fast_variance=False, dtype=jnp.float32, name=name)
 
 
 class Attention(nn.Module):
+  """Fused-qkv self-attention; qkv rows [q; k; v], each head-major (PyTorch's layout)."""
   heads: int
   query_block: int = 256
   dtype: jnp.dtype = jnp.float32
+  implementation: str | None = None  # jax.nn.dot_product_attention's, off CPU
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
+    """x [B, N, C], key_mask [B, N] (True = real token) -> [B, N, C]."""
     b, n, c = x.shape
     qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(x).reshape(b, n, 3, self.heads, -1)
-    out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2],
-                                query_block=self.query_block)
+    out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], key_mask,
+                                query_block=self.query_block, implementation=self.implementation)
     return nn.Dense(c, dtype=self.dtype, name="proj")(out.reshape(b, n, c))
 
 
@@ -96,18 +101,21 @@ class Mlp(nn.Module):
 
 
 class Block(nn.Module):
+  """Pre-norm transformer block: x += [LS](Attn(LN(x))); x += [LS](MLP(LN(x)))."""
   config: ViTConfig
   query_block: int = 256
   dtype: jnp.dtype = jnp.float32
+  implementation: str | None = None
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
     c = self.config
-    gamma = lambda name: self.param(name, nn.initializers.ones, (c.width,))
-    attn = Attention(c.heads, self.query_block, self.dtype, name="attn")
+    gamma = lambda name: (self.param(name, nn.initializers.ones, (c.width,))
+                          if c.layerscale else 1.0)
+    attn = Attention(c.heads, self.query_block, self.dtype, self.implementation, name="attn")
     mlp = Mlp(c.mlp_hidden, c.swiglu, self.dtype, name="mlp")
-    x = x + gamma("ls1") * attn(_layer_norm("norm1")(x))
-    return (x + gamma("ls2") * mlp(_layer_norm("norm2")(x))).astype(jnp.float32)
+    x = x + gamma("ls1") * attn(layer_norm("norm1")(x), key_mask)
+    return (x + gamma("ls2") * mlp(layer_norm("norm2")(x))).astype(jnp.float32)
 
 
 class DinoV2(nn.Module):
@@ -146,7 +154,7 @@ class DinoV2(nn.Module):
       x = Block(c, self.query_block, self.dtype, name=f"blocks_{i}")(x)
       if i in layers:
         taps[i] = x[:, 1 + c.registers:].reshape(b, h, w, c.width)
-    tokens = _layer_norm("norm")(x)[:, 1 + c.registers:].reshape(b, h, w, c.width)
+    tokens = layer_norm("norm")(x)[:, 1 + c.registers:].reshape(b, h, w, c.width)
     if self.frozen:
       tokens, taps = jax.lax.stop_gradient((tokens, taps))
     return tokens, taps

@@ -38,6 +38,7 @@ class Stage:
   coord: np.ndarray  # [n, 3] float: the kept point (stage 0), else the mean of its children
   depth: int  # serialization depth (adaptive)
   order: np.ndarray  # [4, n] point at each curve position, in the stage's permuted slot order
+  permutation: np.ndarray  # [4] order (index into CloudStructure.orders) held by each slot
   gather: np.ndarray  # [4, P, K] point per patch slot (n = empty)
   key_valid: np.ndarray  # [4, P, K]
   unpatch: np.ndarray  # [4, n] flat slot holding each point's output
@@ -53,6 +54,13 @@ class Stage:
 class CloudStructure:
   sample: gs.GridSample  # level-0 voxelization of the raw scan
   stages: list[Stage]
+  orders: tuple[str, ...] = serialization.ORDERS
+
+  def curve(self, order: str, stage: int = 0) -> np.ndarray:
+    """[n] points of a stage along the named curve (e.g. "hilbert")."""
+    s = self.stages[stage]
+    slot = int(np.flatnonzero(np.asarray(s.permutation) == self.orders.index(order))[0])
+    return s.order[slot]
 
 
 def order_permutations(seed: int | np.random.Generator, num_stages: int = NUM_STAGES,
@@ -75,7 +83,7 @@ def _stage(grid_coord: np.ndarray, coord: np.ndarray, permutation: np.ndarray,
     counts = np.bincount(cluster, minlength=len(coarse))[:, None]
     coarse_coord = np.stack([np.bincount(cluster, coord[:, a], len(coarse)) for a in range(3)],
                             1) / counts
-  stage = Stage(grid_coord, coord, depth, order, np.stack([p[0] for p in patches]),
+  stage = Stage(grid_coord, coord, depth, order, np.asarray(permutation), np.stack([p[0] for p in patches]),
                 np.stack([p[1] for p in patches]), np.stack([p[2] for p in patches]),
                 tables.neighbour_table(grid_coord), cluster)
   return stage, coarse, coarse_coord
@@ -93,7 +101,7 @@ def build_structure(coord: np.ndarray, grid_size: float, permutations: np.ndarra
     stage, grid, points = _stage(grid, points, permutation, orders, patch_size,
                                  s == len(permutations) - 1)
     stages.append(stage)
-  return CloudStructure(sample, stages)
+  return CloudStructure(sample, stages, tuple(orders))
 
 
 def stage_cap(n: int, patch_size: int = PATCH_SIZE) -> int:

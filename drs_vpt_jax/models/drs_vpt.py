@@ -1,0 +1,215 @@
+"""The whole DRS-VPT model: encoders, trunk, heads, pyramids and the unrolled alignment.
+
+    images [B, V, H, W, 3] (ImageNet-normalised)  -> DINOv2 (frozen)          -> image tokens
+    scan (host dict, `ptv3_host.prepare.prepare_scan`, batched) -> Sonata     -> voxel features
+    trunk(image tokens, point tokens = voxel features at token_voxel, log scene scale)
+    image heads: DPT (rays, depth, confidence, mask) and pose per view; scale from the token
+    scan heads:  gated fusion per voxel -> X~^P + W^P; scan pose (Q^P, t~^P) from point tokens
+    pyramids:    3 levels of D-d features + confidences for view 0 and for the voxels
+    alignment:   T_cam0_scan from (Q^P, sg(s) t~^P), refined coarse to fine (align/refine.py)
+
+The scan's K points are its level-0 voxels (the downsampled cloud P^ of the paper); the
+alignment projects their scan-frame coordinates `coord_0` with view 0's intrinsics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
+from drs_vpt_jax.align.refine import RefineResult, initial_pose, refine
+from drs_vpt_jax.align.solver import damping_from_logit
+from drs_vpt_jax.models.heads.dpt import DPTConfig, DPTFeature, DPTRegressor, dense_adaptor
+from drs_vpt_jax.models.heads.pose import PoseHead
+from drs_vpt_jax.models.heads.pyramid import ImagePyramid, PointPyramid, PyramidConfig
+from drs_vpt_jax.models.heads.scale import ScaleHead
+from drs_vpt_jax.models.heads.scan import GatedFusion, ScanHead
+from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
+from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
+from drs_vpt_jax.models.vit import VARIANTS, DinoV2, ViTConfig
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class DRSVPTConfig:
+  encoder: ViTConfig = VARIANTS["L"]
+  encoder_frozen: bool = True
+  sonata: PTv3Config = PTv3Config()
+  trunk: TrunkConfig = TrunkConfig()
+  dpt: DPTConfig = DPTConfig()
+  pose_width: int = 784
+  scale_width: int = 196
+  fusion_dim: int = 768
+  pyramid: PyramidConfig = PyramidConfig()
+  align: AlignConfig = AlignConfig()
+  learned_damping: bool = True  # PixLoc's per-level, per-parameter damping; else GN (0)
+  num_point_tokens: int = 5000  # host side: `prepare_scan(num_tokens=...)`
+  token_order: str = "hilbert"
+  dtype: Any = jnp.float32  # compute dtype of the encoder (see with_compute_dtype)
+
+  def with_compute_dtype(self, dtype: Any) -> DRSVPTConfig:
+    """Encoder, Sonata and trunk computing in `dtype` (params, norms, heads stay float32)."""
+    return dataclasses.replace(self, dtype=dtype,
+                               sonata=dataclasses.replace(self.sonata, dtype=dtype),
+                               trunk=dataclasses.replace(self.trunk, dtype=dtype))
+
+
+PRESETS = {
+    # The paper: ViT-L/14, Sonata, the 24-block MapAnything V1 trunk, 5,000 point tokens.
+    "full": DRSVPTConfig(),
+    # CPU development: same structure, small widths; forward + backward in seconds.
+    "tiny": DRSVPTConfig(
+        encoder=ViTConfig(64, 2, 2, 128),
+        sonata=PTv3Config(channels=(16, 16, 32, 32, 32), depths=(1, 1, 1, 1, 1),
+                          heads=(1, 1, 2, 2, 2), drop_path=0.0, out_dim=64),
+        trunk=TrunkConfig(dim=64, depth=6, heads=2, image_dim=64, point_dim=64, taps=(1, 3)),
+        dpt=DPTConfig(layer_dims=(16, 16, 32, 32), feature_dim=32, regressor_dim=16),
+        pose_width=32, scale_width=16, fusion_dim=64,
+        pyramid=PyramidConfig(dim=24, image_channels=(32, 16, 16), point_width=32),
+        num_point_tokens=128),
+}
+
+
+def preset(name: str) -> DRSVPTConfig:
+  if name not in PRESETS:
+    raise ValueError(f"unknown model preset {name!r}; expected one of {sorted(PRESETS)}")
+  return PRESETS[name]
+
+
+class ViewOutputs(NamedTuple):
+  """Per view i, in the frame of view 0, up to scale (multiply by s for metres)."""
+  quat: Array  # [B, V, 4] Q_i, camera-to-view-0 rotation (x, y, z, w)
+  t_tilde: Array  # [B, V, 3] t~_i
+  rays: Array  # [B, V, H, W, 3] R_i, unit, camera frame
+  depth: Array  # [B, V, H, W] D~_i along the ray
+  confidence: Array  # [B, V, H, W] W^X_i >= 1
+  mask_logit: Array  # [B, V, H, W] non-ambiguous mask logit
+  local_points: Array  # [B, V, H, W, 3] L~_i = D~_i R_i
+  world_points: Array  # [B, V, H, W, 3] X~_i = R(Q_i) L~_i + t~_i
+
+
+class ScanOutputs(NamedTuple):
+  points_tilde: Array  # [B, K, 3] X~^P, voxels transformed into view 0, up to scale
+  confidence: Array  # [B, K] W^P >= 1
+  quat: Array  # [B, 4] Q^P
+  t_tilde: Array  # [B, 3] t~^P
+  valid: Array  # [B, K] real (not padded) voxels
+
+
+class Pyramids(NamedTuple):
+  """Alignment features, coarse to fine (lists of L levels)."""
+  image_features: list[Array]  # F_I^(l) [B, h_l, w_l, D] of view 0
+  image_weights: list[Array]  # W_I^(l) [B, h_l, w_l] in (0, 1)
+  point_features: list[Array]  # F_P^(l) [B, K, D]
+  point_weights: list[Array]  # W_P^(l) [B, K] in (0, 1), zero on padding
+
+
+class DRSVPTOutput(NamedTuple):
+  scale: Array  # [B] s, metric
+  views: ViewOutputs
+  scan: ScanOutputs
+  pyramids: Pyramids
+  T_init: Array  # [B, 4, 4] T_cam0_scan from (Q^P, sg(s) t~^P)
+  alignment: RefineResult | None  # T_cam_scan after each level; None if not aligned
+
+  @property
+  def T_cam0_scan(self) -> Array:
+    return self.T_init if self.alignment is None else self.alignment.T_cam_scan
+
+  @property
+  def metric_world_points(self) -> Array:
+    return self.scale[:, None, None, None, None] * self.views.world_points
+
+
+def gather_rows(x: Array, index: Array) -> Array:
+  """x [B, N, C] at index [B, M] -> [B, M, C]; index N (the sentinel) gives a zero row."""
+  padded = jnp.pad(x, ((0, 0), (0, 1), (0, 0)))
+  return jnp.take_along_axis(padded, index[..., None], axis=1)
+
+
+def compose_point_maps(quat: Array, t_tilde: Array, rays: Array, depth: Array
+                       ) -> tuple[Array, Array]:
+  """L~ = D~ R and X~ = R(Q) L~ + t~ per view: ([B, V, H, W, 3], [B, V, H, W, 3])."""
+  local = depth[..., None] * rays
+  R = geo.quat_to_matrix(quat)  # [B, V, 3, 3]
+  world = jnp.einsum("bvij,bvhwj->bvhwi", R, local, precision=jax.lax.Precision.HIGHEST)
+  return local, world + t_tilde[:, :, None, None]
+
+
+class DRSVPT(nn.Module):
+  config: DRSVPTConfig = DRSVPTConfig()
+
+  def _encode_images(self, images: Array) -> Array:
+    c = self.config
+    b, v = images.shape[:2]
+    tokens, _ = DinoV2(c.encoder, c.encoder_frozen, dtype=c.dtype, name="encoder")(
+        images.reshape((b * v,) + images.shape[2:]))
+    return tokens.reshape((b, v) + tokens.shape[1:])
+
+  def _encode_scan(self, scan: dict[str, Array], deterministic: bool) -> Array:
+    run = nn.vmap(lambda m, f, s: m(f, s, deterministic)[0], variable_axes={"params": None},
+                  split_rngs={"params": False, "dropout": True})
+    return run(Sonata(self.config.sonata, name="sonata"), scan["feat"], scan)
+
+  def _image_heads(self, hooks: tuple[Array, ...], image_hw: tuple[int, int]):
+    c = self.config
+    b, v, h, w = hooks[0].shape[:4]
+    flat = [x.reshape((b * v,) + x.shape[2:]) for x in hooks]
+    paths = DPTFeature(c.dpt, name="dense_head")(flat)
+    raw = DPTRegressor(c.dpt, name="dense_regressor")(paths.p1, image_hw)
+    dense = dense_adaptor(raw.reshape((b, v) + raw.shape[1:]))
+    quat, t = PoseHead(c.pose_width, name="pose_head")(flat[-1].reshape(b * v, h * w, -1))
+    quat, t = quat.reshape(b, v, 4), t.reshape(b, v, 3)
+    local, world = compose_point_maps(quat, t, dense.rays, dense.depth)
+    views = ViewOutputs(quat, t, dense.rays, dense.depth, dense.confidence, dense.mask_logit,
+                        local, world)
+    view0 = [p.reshape((b, v) + p.shape[1:])[:, 0] for p in (paths.p3, paths.p2, paths.p1)]
+    return views, ImagePyramid(c.pyramid, name="image_pyramid")(view0)
+
+  @nn.compact
+  def __call__(self, images: Array, intrinsics: Array, scan: dict[str, Array],
+               align: bool = True, deterministic: bool = True) -> DRSVPTOutput:
+    """images [B, V, H, W, 3] normalised; intrinsics [B, V, 3, 3] at (H, W); scan: batched
+    `prepare_scan` dict (one bucket). align: run the unrolled refinement."""
+    c = self.config
+    image_hw = images.shape[2:4]
+    voxel_features = self._encode_scan(scan, deterministic)  # [B, N_0, point_dim]
+    point_tokens = gather_rows(voxel_features, scan["token_voxel"])
+    trunk = Trunk(c.trunk, name="trunk")(self._encode_images(images), point_tokens,
+                                         scan["token_valid"], scan["log_scale"])
+    views, (image_features, image_weights) = self._image_heads(trunk.image_hooks, image_hw)
+    scale = ScaleHead(c.scale_width, name="scale_head")(trunk.scale_token)
+
+    valid = scan["valid_0"]
+    context = gather_rows(trunk.points, scan["voxel_token"])
+    fused = jnp.where(valid[..., None],
+                      GatedFusion(c.fusion_dim, name="fusion")(context, voxel_features), 0.0)
+    points_tilde, confidence = ScanHead(name="scan_head")(fused)
+    scan_quat, scan_t = PoseHead(c.pose_width, name="scan_pose_head")(
+        trunk.points, scan["token_valid"])
+    scan_out = ScanOutputs(points_tilde, confidence, scan_quat, scan_t, valid)
+    point_features, point_weights = PointPyramid(c.pyramid, name="point_pyramid")(fused)
+    point_weights = [w * valid for w in point_weights]
+    pyramids = Pyramids(image_features, image_weights, point_features, point_weights)
+
+    T_init = initial_pose(scan_quat, scan_t, scale)
+    alignment = None
+    if align:
+      levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
+                                              image_weights)]
+      alignment = refine(T_init, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
+                         self._damping())
+    return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
+
+  def _damping(self) -> Array | float:
+    if not self.config.learned_damping:
+      return 0.0
+    theta = self.param("damping_logit", nn.initializers.zeros, (self.config.pyramid.levels, 6))
+    return damping_from_logit(theta)

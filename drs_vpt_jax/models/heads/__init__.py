@@ -1,0 +1,1 @@
+"""Output heads of DRS-VPT: image DPT, per-view pose, scale, scan, feature pyramids."""
