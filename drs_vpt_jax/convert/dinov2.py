@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drs_vpt_jax.convert.io import KeyAccountant
+from drs_vpt_jax.convert.io import KeyAccountant, fill
+from drs_vpt_jax.utils.tree import flat_shapes
 from drs_vpt_jax.models.vit import DinoV2, VARIANTS, ViTConfig
 
 MAPANYTHING_PREFIX = "encoder.model."
@@ -131,10 +132,8 @@ def _param_rules(config: ViTConfig) -> dict[tuple[str, ...], tuple[str, Callable
 
 def expected_shapes(config: ViTConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
   """Flax param shapes of DinoV2(config), without allocating them."""
-  shapes = jax.eval_shape(lambda: DinoV2(config).init(
-      jax.random.key(0), jnp.zeros((1, 14, 14, 3))))["params"]
-  return {tuple(k.key for k in path): leaf.shape
-          for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]}
+  return flat_shapes(jax.eval_shape(lambda: DinoV2(config).init(
+      jax.random.key(0), jnp.zeros((1, 14, 14, 3))))["params"])
 
 
 def convert(tensors: dict[str, np.ndarray], config: ViTConfig | None = None
@@ -150,21 +149,8 @@ def convert(tensors: dict[str, np.ndarray], config: ViTConfig | None = None
   elif layout == "hf":
     tensors = _to_hub_names(tensors)
   config = config or infer_config(tensors)
-  shapes = expected_shapes(config)
   accountant = KeyAccountant(tensors, dropped=("mask_token",))
-  flat = {}
-  for path, (source, fn) in _param_rules(config).items():
-    value = accountant.take(source)
-    if value is None:
-      continue
-    value = np.asarray(fn(value), np.float32)
-    if value.shape != shapes[path]:
-      raise ValueError(f"{source}: shape {value.shape} after conversion, Flax param "
-                       f"{'/'.join(path)} expects {shapes[path]}")
-    flat[path] = value
-  accountant.check(f"DINOv2 ({layout} layout)")
-  unfilled = sorted("/".join(p) for p in set(shapes) - set(flat))
-  if unfilled:
-    raise KeyError(f"Flax params not filled: {unfilled}")
+  flat = fill(_param_rules(config), accountant, expected_shapes(config),
+              f"DINOv2 ({layout} layout)")
   num = sum(v.size for v in flat.values())
   return traverse_util.unflatten_dict(flat), Report(layout, config, num, accountant.dropped, outside)

@@ -8,8 +8,11 @@ state dict under "model" (or "state_dict") is unwrapped.
 from __future__ import annotations
 
 import os
+from typing import Callable
 
 import numpy as np
+
+from drs_vpt_jax.utils.tree import Path
 
 
 def load_state_dict(path: str) -> dict[str, np.ndarray]:
@@ -59,6 +62,37 @@ class KeyAccountant:
       raise KeyError(f"{what}: missing source tensors {self.missing[:20]}"
                      f"{' ...' if len(self.missing) > 20 else ''}; unexpected source tensors "
                      f"{unexpected[:20]}{' ...' if len(unexpected) > 20 else ''}")
+
+
+def fill(rules: dict[Path, tuple[str | tuple[str, ...], Callable]], accountant: KeyAccountant,
+         shapes: dict[Path, tuple[int, ...]], what: str, new: tuple[Path, ...] = ()
+         ) -> dict[Path, np.ndarray]:
+  """Flax path -> float32 value by `rules` (path -> (source name, fn), or a tuple of names whose
+  converted values are stacked along a new leading axis, for nn.scan'ed layers).
+
+  Raises on a wrong shape, on source tensors missing or left over, and on params in `shapes`
+  that no rule filled (except `new` ones, which keep their fresh initialisation).
+  """
+  unknown = sorted("/".join(p) for p in rules if p not in shapes)
+  if unknown:
+    raise KeyError(f"{what}: the model has no params {unknown[:10]}: config mismatch?")
+  flat = {}
+  for path, (source, fn) in rules.items():
+    names = source if isinstance(source, tuple) else (source,)
+    values = [accountant.take(n) for n in names]
+    if any(v is None for v in values):
+      continue
+    value = np.stack([fn(v) for v in values]) if isinstance(source, tuple) else fn(values[0])
+    value = np.asarray(value, np.float32)
+    if value.shape != tuple(shapes[path]):
+      raise ValueError(f"{names[0]}: shape {value.shape} after conversion, Flax param "
+                       f"{'/'.join(path)} expects {tuple(shapes[path])}")
+    flat[path] = value
+  accountant.check(what)
+  unfilled = sorted("/".join(p) for p in set(shapes) - set(flat) - set(new))
+  if unfilled:
+    raise KeyError(f"{what}: Flax params not filled: {unfilled}")
+  return flat
 
 
 def save_params(out_dir: str, params: dict, meta: dict) -> str:

@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drs_vpt_jax.convert.io import KeyAccountant
+from drs_vpt_jax.convert.io import KeyAccountant, fill
+from drs_vpt_jax.utils.tree import flat_shapes
 from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
 
 NEW_PARAMS = (("out_proj", "kernel"), ("out_proj", "bias"))
@@ -84,21 +85,8 @@ def convert(state_dict: dict[str, np.ndarray], config: PTv3Config = PTv3Config()
   flat = {tuple(k.key for k in path): leaf for path, leaf in
           jax.tree_util.tree_flatten_with_path(init_params)[0]}
   accountant = KeyAccountant(tensors, dropped=("embedding.mask_token",))
-  out, count = {}, 0
-  for path, (source, fn) in _rules(config).items():
-    value = accountant.take(source)
-    if value is None:
-      continue
-    value = np.asarray(fn(value), np.float32)
-    if value.shape != flat[path].shape:
-      raise ValueError(f"{source}: shape {value.shape} after conversion, Flax param "
-                       f"{'/'.join(path)} expects {flat[path].shape}")
-    out[path] = value
-    count += value.size
-  accountant.check("Sonata")
-  unfilled = sorted("/".join(p) for p in set(flat) - set(out) - set(NEW_PARAMS))
-  if unfilled:
-    raise KeyError(f"Flax params not filled: {unfilled}")
+  out = fill(_rules(config), accountant, flat_shapes(init_params), "Sonata", new=NEW_PARAMS)
+  count = sum(v.size for v in out.values())
   return traverse_util.unflatten_dict({path: out.get(path, v) for path, v in flat.items()}), count
 
 

@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
@@ -31,8 +32,10 @@ from drs_vpt_jax.models.heads.pyramid import ImagePyramid, PointPyramid, Pyramid
 from drs_vpt_jax.models.heads.scale import ScaleHead
 from drs_vpt_jax.models.heads.scan import GatedFusion, ScanHead
 from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
+from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
 from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
 from drs_vpt_jax.models.vit import VARIANTS, DinoV2, ViTConfig
+from drs_vpt_jax.utils.tree import flat_shapes
 
 Array = jax.Array
 
@@ -128,6 +131,31 @@ class DRSVPTOutput(NamedTuple):
     return self.scale[:, None, None, None, None] * self.views.world_points
 
 
+def example_inputs(config: DRSVPTConfig, batch: int = 1, views: int = 1,
+                   image_hw: tuple[int, int] = (28, 28), num_points: int = 64, seed: int = 0
+                   ) -> tuple[Array, Array, dict[str, Array]]:
+  """Random (images, intrinsics, scan) of the given sizes, e.g. for init or eval_shape."""
+  rng = np.random.default_rng(seed)
+  h, w = image_hw
+  images = jnp.asarray(rng.normal(size=(batch, views, h, w, 3)), jnp.float32)
+  K = jnp.broadcast_to(geo.intrinsics(float(w), float(w), w / 2, h / 2), (batch, views, 3, 3))
+  points = [rng.uniform(-2.0, 2.0, (num_points, 3)) + np.array([0.0, 0.0, 4.0])
+            for _ in range(batch)]
+  scan = prepare_batch(points, num_tokens=config.num_point_tokens, token_order=config.token_order,
+                       grid_size=0.01, normals=np.tile([0.0, 0.0, 1.0], (num_points, 1)))
+  return images, K, jax.tree.map(jnp.asarray, scan)
+
+
+def init_params(config: DRSVPTConfig, rng: Array) -> dict:
+  """Fresh params (shapes do not depend on the input sizes)."""
+  return jax.jit(lambda r: DRSVPT(config).init(r, *example_inputs(config), align=False))(rng)
+
+
+def param_shapes(config: DRSVPTConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
+  """{path: shape} of every param, without allocating any."""
+  return flat_shapes(jax.eval_shape(lambda: init_params(config, jax.random.key(0)))["params"])
+
+
 def gather_rows(x: Array, index: Array) -> Array:
   """x [B, N, C] at index [B, M] -> [B, M, C]; index N (the sentinel) gives a zero row."""
   padded = jnp.pad(x, ((0, 0), (0, 1), (0, 0)))
@@ -200,12 +228,13 @@ class DRSVPT(nn.Module):
     pyramids = Pyramids(image_features, image_weights, point_features, point_weights)
 
     T_init = initial_pose(scan_quat, scan_t, scale)
+    damping = self._damping()
     alignment = None
     if align:
       levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
                                               image_weights)]
       alignment = refine(T_init, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
-                         self._damping())
+                         damping)
     return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
 
   def _damping(self) -> Array | float:

@@ -1,17 +1,28 @@
-"""One raw scan -> every array the model needs for it (host side, NumPy).
+"""Raw scans -> every array the model needs for them (host side, NumPy).
 
-grid size (adaptive unless given) -> Sonata structure at a static bucket -> input features and
-log(scene scale) of the level-0 voxels -> the trunk's point tokens. The result is a flat dict of
-fixed-shape arrays for a bucket; `structure.stack_padded` batches clouds of one bucket.
+grid size (adaptive unless given) -> Sonata structure -> input features and log(scene scale) of
+the level-0 voxels (`build_scan`); then static per-stage caps (a bucket), padding and the
+trunk's point tokens (`pad_scan`). `prepare_scan` does both for one cloud at its own bucket;
+`prepare_batch` pads several clouds to one common bucket and stacks them.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from drs_vpt_jax.models.ptv3_host import features, structure as st
 from drs_vpt_jax.models.ptv3_host.grid_sample import adaptive_grid_size
 from drs_vpt_jax.models.ptv3_host.tokens import point_tokens
+
+
+@dataclasses.dataclass
+class BuiltScan:
+  cloud: st.CloudStructure
+  feat: np.ndarray  # [M, 9] Sonata input features of the M level-0 voxels
+  log_scale: float  # log(scene scale)
+  grid_size: float
 
 
 def check_points(points: np.ndarray, name: str = "scan") -> np.ndarray:
@@ -27,29 +38,56 @@ def check_points(points: np.ndarray, name: str = "scan") -> np.ndarray:
   return points.astype(np.float64)
 
 
-def prepare_scan(points: np.ndarray, *, num_tokens: int, is_metric: bool = True,
-                 grid_size: float | None = None, normals: np.ndarray | None = None,
-                 token_order: str = "hilbert", seed: int = 0,
-                 buckets: tuple[int, ...] = st.BUCKETS) -> dict[str, np.ndarray]:
-  """Model inputs for raw points [N, 3] (scan frame).
-
-  Keys: everything of `pad_structure` except raw_to_voxel (coord_0 [N_0, 3] are the voxel
-  points the alignment projects), feat [N_0, 9], log_scale [], grid_size [], and the token
-  tables of `point_tokens`. normals: per raw point, else estimated on the voxels.
-  """
+def build_scan(points: np.ndarray, *, is_metric: bool = True, grid_size: float | None = None,
+               normals: np.ndarray | None = None, seed: int = 0) -> BuiltScan:
+  """Structure and features of raw points [N, 3] (scan frame). normals: per raw point, else
+  estimated on the voxels."""
   points = check_points(points)
   if grid_size is None:
     grid_size = adaptive_grid_size(points, is_metric)
   cloud = st.build_structure(points, grid_size, st.order_permutations(seed), seed)
-  caps = st.choose_bucket(cloud, buckets)
-  padded = st.pad_structure(cloud, caps, raw_cap=len(points))
-  del padded["raw_to_voxel"]
   voxels = points[cloud.sample.index]
   voxel_normals = (features.estimate_normals(voxels) if normals is None
                    else np.asarray(normals, np.float32)[cloud.sample.index])
   feat, log_scale = features.sonata_features(voxels, voxel_normals)
-  feat_padded = np.zeros((caps[0], feat.shape[1]), np.float32)
-  feat_padded[:len(feat)] = feat
-  return padded | point_tokens(cloud, num_tokens, caps[0], token_order) | {
-      "feat": feat_padded, "log_scale": np.asarray(log_scale, np.float32),
-      "grid_size": np.asarray(grid_size, np.float32)}
+  return BuiltScan(cloud, feat, log_scale, float(grid_size))
+
+
+def pad_scan(built: BuiltScan, caps: tuple[int, ...], num_tokens: int,
+             token_order: str = "hilbert") -> dict[str, np.ndarray]:
+  """Fixed-shape model inputs at per-stage caps.
+
+  Keys: everything of `pad_structure` except raw_to_voxel (coord_0 [N_0, 3] are the voxel
+  points the alignment projects), feat [N_0, 9], log_scale [], grid_size [], and the token
+  tables of `point_tokens`.
+  """
+  padded = st.pad_structure(built.cloud, caps, raw_cap=len(built.cloud.sample.inverse))
+  del padded["raw_to_voxel"]
+  feat = np.zeros((caps[0], built.feat.shape[1]), np.float32)
+  feat[:len(built.feat)] = built.feat
+  return padded | point_tokens(built.cloud, num_tokens, caps[0], token_order) | {
+      "feat": feat, "log_scale": np.asarray(built.log_scale, np.float32),
+      "grid_size": np.asarray(built.grid_size, np.float32)}
+
+
+def prepare_scan(points: np.ndarray, *, num_tokens: int, token_order: str = "hilbert",
+                 buckets: tuple[int, ...] = st.BUCKETS, **build) -> dict[str, np.ndarray]:
+  """One cloud at its own bucket; `build`: keyword arguments of `build_scan`."""
+  built = build_scan(points, **build)
+  return pad_scan(built, st.choose_bucket(built.cloud, buckets), num_tokens, token_order)
+
+
+def common_caps(built: list[BuiltScan], buckets: tuple[int, ...] = st.BUCKETS
+                ) -> tuple[int, ...]:
+  """The smallest per-stage caps that hold every cloud (each stage: max over the clouds)."""
+  return tuple(int(c) for c in np.max([st.choose_bucket(b.cloud, buckets) for b in built], 0))
+
+
+def prepare_batch(points: list[np.ndarray], *, num_tokens: int, token_order: str = "hilbert",
+                  buckets: tuple[int, ...] = st.BUCKETS, seeds: list[int] | None = None,
+                  **build) -> dict[str, np.ndarray]:
+  """Several clouds padded to their common caps and stacked [B, ...]."""
+  seeds = list(range(len(points))) if seeds is None else seeds
+  built = [build_scan(p, seed=s, **build) for p, s in zip(points, seeds)]
+  caps = common_caps(built, buckets)
+  return st.stack_padded([pad_scan(b, caps, num_tokens, token_order) for b in built])
