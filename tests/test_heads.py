@@ -121,7 +121,7 @@ def test_pose_head_against_torch_and_mask():
   params = head.init(jax.random.key(0), tokens)
   params = jax.tree.map(lambda x: x + 0.1 * rng.normal(size=x.shape).astype(np.float32), params)
   quat, t = head.apply(params, tokens)
-  p = jax.tree.map(lambda a: torch.from_numpy(np.asarray(a)), params["params"])
+  p = jax.tree.map(lambda a: torch.from_numpy(np.array(a)), params["params"])
   lin = lambda x, q: x @ q["kernel"] + q["bias"]
   # As upstream: 1x1 convs on the [C, h, w] map, adaptive average pooling, MLP, [t, q].
   x = lin(torch.from_numpy(tokens), p["proj"])
