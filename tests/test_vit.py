@@ -209,7 +209,7 @@ def test_converter_rejects_missing_unexpected_and_misshaped_tensors():
 def test_mapanything_v1_encoder_key_set_is_exactly_upstream():
   """The converter's ViT-L/14 source names and shapes equal MapAnything V1's encoder.model.*."""
   import os
-  path = os.path.join(os.path.dirname(__file__), "data", "mapanything_v1_encoder_keys.tsv")
+  path = os.path.join(os.path.dirname(__file__), "data", "mapanything_v1_hf_keys.tsv")
   upstream = {}
   for line in open(path):
     if line.startswith("encoder.model."):
