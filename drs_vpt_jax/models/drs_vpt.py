@@ -56,12 +56,22 @@ class DRSVPTConfig:
   num_point_tokens: int = 5000  # host side: `prepare_scan(num_tokens=...)`
   token_order: str = "hilbert"
   dtype: Any = jnp.float32  # compute dtype of the encoder (see with_compute_dtype)
+  query_block: int = 256  # the encoder's CPU attention blocking (models/attention.py)
 
   def with_compute_dtype(self, dtype: Any) -> DRSVPTConfig:
     """Encoder, Sonata and trunk computing in `dtype` (params, norms, heads stay float32)."""
     return dataclasses.replace(self, dtype=dtype,
                                sonata=dataclasses.replace(self.sonata, dtype=dtype),
                                trunk=dataclasses.replace(self.trunk, dtype=dtype))
+
+
+def for_cost_analysis(config: DRSVPTConfig) -> DRSVPTConfig:
+  """The same function without loops (XLA's cost analysis counts a loop body once):
+  unblocked attention everywhere and the trunk's scans unrolled."""
+  big = 1 << 30
+  return dataclasses.replace(
+      config, query_block=big, sonata=dataclasses.replace(config.sonata, query_block=big),
+      trunk=dataclasses.replace(config.trunk, query_block=big, scan_unroll=True))
 
 
 PRESETS = {
@@ -177,7 +187,7 @@ class DRSVPT(nn.Module):
   def _encode_images(self, images: Array) -> Array:
     c = self.config
     b, v = images.shape[:2]
-    tokens, _ = DinoV2(c.encoder, c.encoder_frozen, dtype=c.dtype, name="encoder")(
+    tokens, _ = DinoV2(c.encoder, c.encoder_frozen, c.query_block, c.dtype, name="encoder")(
         images.reshape((b * v,) + images.shape[2:]))
     return tokens.reshape((b, v) + tokens.shape[1:])
 

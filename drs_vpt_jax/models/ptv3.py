@@ -41,6 +41,7 @@ class PTv3Config:
   upcast: str = "1232"  # or "1088"
   remat: bool = False
   dtype: jnp.dtype = jnp.float32  # compute dtype of matmuls; params and norms stay float32
+  query_block: int = 256  # CPU attention blocking (models/attention.py)
 
   @property
   def upcast_channels(self) -> int:
@@ -73,6 +74,7 @@ class Block(nn.Module):
   drop_path: float
   mlp_ratio: int
   dtype: jnp.dtype
+  query_block: int = 256
 
   @nn.compact
   def __call__(self, x: Array, valid: Array, neighbours: Array, gather: Array,
@@ -86,7 +88,8 @@ class Block(nn.Module):
     qkv = dense(3 * c, "qkv")(_ln("norm1")(x))
     p, k = gather.shape
     qkv = _with_zero_row(qkv)[gather].reshape(p, k, 3, self.heads, c // self.heads)
-    out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], key_valid)
+    out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], key_valid,
+                                query_block=self.query_block)
     out = out.reshape(p * k, c)[unpatch]
     drop = DropPath(self.drop_path)
     x = x + drop(dense(c, "proj")(out), deterministic)
@@ -132,7 +135,7 @@ class Sonata(nn.Module):
             x, structure[f"cluster_{s - 1}"], valid)
       for i in range(c.depths[s]):
         slot = i % NUM_ORDERS
-        x = block_cls(c.channels[s], c.heads[s], rates[b], c.mlp_ratio, c.dtype,
+        x = block_cls(c.channels[s], c.heads[s], rates[b], c.mlp_ratio, c.dtype, c.query_block,
                       name=f"stage_{s}_block_{i}")(
             x, valid, structure[f"neighbours_{s}"], structure[f"gather_{s}"][slot],
             structure[f"key_valid_{s}"][slot], structure[f"unpatch_{s}"][slot], deterministic)

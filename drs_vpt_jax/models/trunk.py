@@ -54,6 +54,7 @@ class TrunkConfig:
   dtype: jnp.dtype = jnp.float32  # matmul/attention compute dtype; norms and residuals f32
   query_block: int = 256  # CPU attention blocking (models/attention.py)
   attention_impl: str | None = None  # jax.nn.dot_product_attention's implementation
+  scan_unroll: int | bool = 1  # nn.scan unroll (True: straight-line code, e.g. for cost analysis)
 
   def __post_init__(self):
     if self.depth % 2:
@@ -151,7 +152,7 @@ class Trunk(nn.Module):
     hooks = [fused]
     for k, length in enumerate(c.segments):
       pairs = nn.scan(pair, variable_axes={"params": 0}, split_rngs={"params": True},
-                      in_axes=nn.broadcast, length=length)
+                      in_axes=nn.broadcast, length=length, unroll=c.scan_unroll)
       x, _ = pairs(c, v, h * w, name=f"pairs_{k}")(x, mask)
       if k < len(c.segments) - 1:
         hooks.append(norm(x[:, :n]).reshape(b, v, h, w, c.dim))
