@@ -1,0 +1,105 @@
+"""Reading the file formats the readers meet: scans, images, depth maps, small text tables.
+
+Every reader fails with `BadSample` naming the dataset and the path (missing file, truncated
+binary, unreadable image), never with a bare OSError or a silently wrong array.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from drs_vpt_jax.data.sample import BadSample
+
+
+def need(path: str, dataset: str) -> str:
+  """`path` if it is a file, else BadSample naming the dataset and path."""
+  if not os.path.isfile(path):
+    raise BadSample(f"{dataset}: missing file {path}")
+  return path
+
+
+def read_bin_scan(path: str, dataset: str, columns: int = 4) -> tuple[np.ndarray, np.ndarray]:
+  """KITTI/nuScenes-style float32 binary sweep: (points [N, 3], intensity [N])."""
+  raw = np.fromfile(need(path, dataset), np.float32)
+  if raw.size % columns:
+    raise BadSample(f"{dataset}: {path} holds {raw.size} float32 values, not a multiple of "
+                    f"{columns} (truncated?)")
+  raw = raw.reshape(-1, columns)
+  return raw[:, :3].copy(), raw[:, 3].copy()
+
+
+def read_scan(path: str, dataset: str = "scan") -> tuple[np.ndarray, np.ndarray | None]:
+  """A scan file by extension: .bin (x y z i float32), .npy ([N, >=3]), .ply / .pcd (open3d).
+  Returns (points [N, 3] float32, intensity [N] or None)."""
+  ext = os.path.splitext(path)[1].lower()
+  if ext == ".bin":
+    return read_bin_scan(path, dataset)
+  if ext == ".npy":
+    arr = np.load(need(path, dataset))
+    if arr.ndim != 2 or arr.shape[1] < 3:
+      raise BadSample(f"{dataset}: {path} holds an array of shape {arr.shape}, expected [N, >=3]")
+    return arr[:, :3].astype(np.float32), (arr[:, 3].astype(np.float32) if arr.shape[1] > 3 else None)
+  if ext in (".ply", ".pcd"):
+    from drs_vpt_jax.utils.o3d import import_open3d  # noqa: PLC0415
+    cloud = import_open3d().io.read_point_cloud(need(path, dataset))
+    points = np.asarray(cloud.points, np.float32)
+    if len(points) == 0:
+      raise BadSample(f"{dataset}: {path} holds no points (or is not a point cloud)")
+    return points, None
+  raise BadSample(f"{dataset}: unsupported scan format {path!r} (expected .bin, .npy, .ply, .pcd)")
+
+
+def read_image(path: str, dataset: str) -> np.ndarray:
+  """uint8 [H, W, 3] RGB."""
+  from PIL import Image, UnidentifiedImageError  # noqa: PLC0415
+  try:
+    with Image.open(need(path, dataset)) as im:
+      return np.asarray(im.convert("RGB"))
+  except (UnidentifiedImageError, OSError) as e:
+    raise BadSample(f"{dataset}: cannot read image {path}: {e}") from e
+
+
+def read_depth_png(path: str, dataset: str, scale: float = 1000.0,
+                   invalid: tuple[int, ...] = (0, 65535)) -> np.ndarray:
+  """uint16 depth PNG -> float32 metres [H, W], 0 where invalid."""
+  from PIL import Image, UnidentifiedImageError  # noqa: PLC0415
+  try:
+    with Image.open(need(path, dataset)) as im:
+      raw = np.asarray(im).astype(np.int64)
+  except (UnidentifiedImageError, OSError) as e:
+    raise BadSample(f"{dataset}: cannot read depth {path}: {e}") from e
+  if raw.ndim != 2:
+    raise BadSample(f"{dataset}: depth {path} has shape {raw.shape}, expected [H, W]")
+  depth = raw.astype(np.float32) / scale
+  depth[np.isin(raw, invalid)] = 0.0
+  return depth
+
+
+def read_matrix(path: str, dataset: str, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
+  """A whitespace-separated matrix (e.g. a 4x4 pose.txt) as float64; 'INF'/'nan' rows raise."""
+  try:
+    values = np.loadtxt(need(path, dataset), dtype=np.float64)
+  except ValueError as e:
+    raise BadSample(f"{dataset}: cannot parse {path}: {e}") from e
+  if values.size != shape[0] * shape[1]:
+    raise BadSample(f"{dataset}: {path} holds {values.size} numbers, expected {shape}")
+  values = values.reshape(shape)
+  if not np.all(np.isfinite(values)):
+    raise BadSample(f"{dataset}: {path} holds non-finite values")
+  return values
+
+
+def read_key_values(path: str, dataset: str) -> dict[str, np.ndarray]:
+  """'KEY: v1 v2 ...' lines (KITTI calib files) -> {KEY: float64 values}."""
+  out = {}
+  for line in open(need(path, dataset)):
+    if ":" not in line:
+      continue
+    key, values = line.split(":", 1)
+    try:
+      out[key.strip()] = np.array(values.split(), np.float64)
+    except ValueError as e:
+      raise BadSample(f"{dataset}: cannot parse {key.strip()!r} in {path}: {e}") from e
+  return out

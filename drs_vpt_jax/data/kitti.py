@@ -1,0 +1,125 @@
+"""KITTI camera-LiDAR pairs, in the odometry layout (the wide-baseline benchmark) and the object
+layout (the shared real frames).
+
+Odometry: ROOT/sequences/NN/{image_2,image_3,velodyne}/NNNNNN.{png,bin}, ROOT/sequences/NN/
+calib.txt with P0..P3 (3x4) and Tr (3x4: Velodyne -> rectified cam0), ROOT/poses/NN.txt (one
+3x4 cam0-to-world per line, only for training sequences). Every frame gives one pair per camera
+(P2 with image_2, P3 with image_3), as the benchmark uses both (eval_protocols.md 2.1).
+Object: ROOT/training/{image_2,velodyne,calib}/NNNNNN.*, calib with P0..P3, R0_rect (3x3),
+Tr_velo_to_cam (3x4); the pair is P2 with image_2.
+
+A rectified projection P_c = K_c [I | b_c] (K_c = P_c[:, :3]) says camera c sits at -b_c in the
+rectified cam0 frame: T_camc_cam0 = [I | b_c], b_c = K_c^-1 P_c[:, 3]. So
+  odometry: T_cam_scan = T_camc_cam0 @ Tr;  object: T_cam_scan = T_camc_cam0 @ R0_rect @ Tr_velo_to_cam.
+The scan is the full 360-degree sweep in the Velodyne frame (no frustum or range crop).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from drs_vpt_jax.data.io import read_bin_scan, read_image, read_key_values
+from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+
+DATASET = "kitti"
+
+
+def rectified_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """(K [3, 3], T_camc_cam0 [4, 4]) of a rectified 3x4 projection matrix."""
+  K = P[:, :3]
+  T = np.eye(4)
+  T[:3, 3] = np.linalg.solve(K, P[:, 3])
+  return K, T
+
+
+def _homogeneous(m: np.ndarray) -> np.ndarray:
+  T = np.eye(4)
+  T[:m.shape[0], :m.shape[1]] = m
+  return T
+
+
+def _calib(path: str, keys: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+  values = read_key_values(path, DATASET)
+  out = {}
+  for key, shape in keys.items():
+    if key not in values or values[key].size != shape[0] * shape[1]:
+      raise BadSample(f"{DATASET}: {path} lacks a {shape[0]}x{shape[1]} {key}")
+    out[key] = values[key].reshape(shape)
+  return out
+
+
+def _pair(image_path: str, scan_path: str, P: np.ndarray, T_cam0rect_scan: np.ndarray,
+          scene: str, frame: str) -> Sample:
+  K, T_camc_cam0 = rectified_camera(P)
+  points, intensity = read_bin_scan(scan_path, DATASET)
+  return make_sample(images=read_image(image_path, DATASET)[None], intrinsics=K[None],
+                     T_cam0_cami=np.eye(4)[None], points=points,
+                     T_cam0_scan=T_camc_cam0 @ T_cam0rect_scan, is_metric=True,
+                     dataset=DATASET, scene=scene, frames=(frame,), scan_id=f"{scene}/{frame[-6:]}",
+                     intensity=intensity)
+
+
+class KittiOdometry:
+  """Random-access source of (frame, camera) pairs of the listed sequences."""
+
+  def __init__(self, root: str, sequences: tuple[str, ...] = ("09", "10"),
+               cameras: tuple[int, ...] = (2, 3)):
+    self.root = root
+    self.index: list[tuple[str, str, int]] = []
+    self.calib: dict[str, dict[str, np.ndarray]] = {}
+    for seq in sequences:
+      base = os.path.join(root, "sequences", seq)
+      keys = {f"P{c}": (3, 4) for c in cameras} | {"Tr": (3, 4)}
+      self.calib[seq] = _calib(os.path.join(base, "calib.txt"), keys)
+      velodyne = os.path.join(base, "velodyne")
+      if not os.path.isdir(velodyne):
+        raise BadSample(f"{DATASET}: missing folder {velodyne}")
+      frames = sorted(f[:-4] for f in os.listdir(velodyne) if f.endswith(".bin"))
+      self.index += [(seq, f, c) for f in frames for c in cameras]
+
+  def __len__(self) -> int:
+    return len(self.index)
+
+  def __getitem__(self, i: int) -> Sample:
+    seq, frame, cam = self.index[i]
+    base = os.path.join(self.root, "sequences", seq)
+    calib = self.calib[seq]
+    return _pair(os.path.join(base, f"image_{cam}", frame + ".png"),
+                 os.path.join(base, "velodyne", frame + ".bin"), calib[f"P{cam}"],
+                 _homogeneous(calib["Tr"]), seq, f"image_{cam}/{frame}")
+
+  def poses(self, seq: str) -> np.ndarray:
+    """[F, 4, 4] cam0-to-world poses of a sequence (poses/NN.txt)."""
+    path = os.path.join(self.root, "poses", f"{seq}.txt")
+    if not os.path.isfile(path):
+      raise BadSample(f"{DATASET}: missing file {path}")
+    rows = np.loadtxt(path, dtype=np.float64).reshape(-1, 3, 4)
+    return np.concatenate([rows, np.broadcast_to([[[0.0, 0.0, 0.0, 1.0]]], (len(rows), 1, 4))], 1)
+
+
+class KittiObject:
+  """Random-access source of the object layout's (image_2, velodyne) pairs."""
+
+  def __init__(self, root: str, split: str = "training"):
+    self.base = os.path.join(root, split)
+    velodyne = os.path.join(self.base, "velodyne")
+    if not os.path.isdir(velodyne):
+      raise BadSample(f"{DATASET}: missing folder {velodyne}")
+    self.frames = sorted(f[:-4] for f in os.listdir(velodyne) if f.endswith(".bin"))
+
+  def __len__(self) -> int:
+    return len(self.frames)
+
+  def calibration(self, frame: str) -> dict[str, np.ndarray]:
+    return _calib(os.path.join(self.base, "calib", frame + ".txt"),
+                  {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)})
+
+  def __getitem__(self, i: int) -> Sample:
+    frame = self.frames[i]
+    c = self.calibration(frame)
+    T_cam0rect_scan = _homogeneous(c["R0_rect"]) @ _homogeneous(c["Tr_velo_to_cam"])
+    return _pair(os.path.join(self.base, "image_2", frame + ".png"),
+                 os.path.join(self.base, "velodyne", frame + ".bin"), c["P2"], T_cam0rect_scan,
+                 "object", f"image_2/{frame}")

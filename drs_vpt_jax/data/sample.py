@@ -1,0 +1,119 @@
+"""The sample every reader produces and every transform consumes.
+
+A `Sample` is one registration problem: V >= 1 images of a scene and one scan, with the ground
+truth. Frames and units (DESIGN.md conventions):
+
+  images        uint8 [V, H, W, 3]  RGB; all views of a sample share H and W
+  intrinsics    float32 [V, 3, 3]   pinhole K at the images' resolution (OpenCV, integer pixel
+                                    centres)
+  T_cam0_cami   float32 [V, 4, 4]   maps camera-i points into camera 0 (view 0: identity)
+  points        float32 [K, 3]      the scan in its own frame (LiDAR / map frame), metres if
+                                    is_metric
+  T_cam0_scan   float32 [4, 4]      maps scan points into camera 0: the registration target
+  is_metric     bool                False for up-to-scale data (no scale loss)
+  dataset, scene                    names; frames: one id per view (tuple of V strings)
+  depth         float32 [V, H, W]   optional ground-truth depth along z in metres, 0 = invalid
+  intensity     float32 [K]         optional per-point reflectance
+  scan_id       str                 id of the scan (a sweep's frame, or the map's name)
+
+`validate` checks shapes, dtypes, finiteness and rigidity and raises `BadSample` naming the
+sample; pipelines configured to skip count such samples instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+class BadSample(ValueError):
+  """A sample (or its files) cannot be used; the message names the dataset and frame."""
+
+
+@dataclasses.dataclass
+class Sample:
+  images: np.ndarray
+  intrinsics: np.ndarray
+  T_cam0_cami: np.ndarray
+  points: np.ndarray
+  T_cam0_scan: np.ndarray
+  is_metric: bool
+  dataset: str
+  scene: str
+  frames: tuple[str, ...]
+  scan_id: str = ""
+  depth: np.ndarray | None = None
+  intensity: np.ndarray | None = None
+
+  @property
+  def name(self) -> str:
+    return f"{self.dataset}/{self.scene}/{','.join(self.frames)}"
+
+  @property
+  def num_views(self) -> int:
+    return int(self.images.shape[0])
+
+  @property
+  def image_hw(self) -> tuple[int, int]:
+    return int(self.images.shape[1]), int(self.images.shape[2])
+
+  def replace(self, **changes) -> Sample:
+    return dataclasses.replace(self, **changes)
+
+
+def _rigid(T: np.ndarray, atol: float = 1e-3) -> bool:
+  R = T[..., :3, :3]
+  eye = np.broadcast_to(np.eye(3), R.shape)
+  bottom = np.broadcast_to([0.0, 0.0, 0.0, 1.0], T.shape[:-2] + (4,))
+  return bool(np.all(np.isfinite(T)) and np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=atol)
+              and np.all(np.linalg.det(R) > 0) and np.allclose(T[..., 3, :], bottom))
+
+
+def validate(s: Sample) -> Sample:
+  """The sample itself, or BadSample saying what is wrong with it."""
+  def bad(what):
+    raise BadSample(f"{s.name}: {what}")
+
+  if s.images.dtype != np.uint8 or s.images.ndim != 4 or s.images.shape[-1] != 3:
+    bad(f"images must be uint8 [V, H, W, 3], got {s.images.dtype} {s.images.shape}")
+  v, h, w = s.images.shape[:3]
+  if v < 1 or h < 1 or w < 1:
+    bad(f"empty images {s.images.shape}")
+  if len(s.frames) != v:
+    bad(f"{len(s.frames)} frame ids for {v} views")
+  if s.intrinsics.shape != (v, 3, 3) or not np.all(np.isfinite(s.intrinsics)):
+    bad(f"intrinsics must be finite [V, 3, 3], got {s.intrinsics.shape}")
+  if np.any(s.intrinsics[:, 0, 0] <= 0) or np.any(s.intrinsics[:, 1, 1] <= 0):
+    bad("non-positive focal length")
+  if s.T_cam0_cami.shape != (v, 4, 4) or not _rigid(s.T_cam0_cami):
+    bad("T_cam0_cami must be rigid [V, 4, 4]")
+  if not np.allclose(s.T_cam0_cami[0], np.eye(4), atol=1e-5):
+    bad("T_cam0_cami[0] must be the identity (view 0 defines the frame)")
+  if s.T_cam0_scan.shape != (4, 4) or not _rigid(s.T_cam0_scan):
+    bad("T_cam0_scan must be a rigid [4, 4]")
+  if s.points.ndim != 2 or s.points.shape[1] != 3 or len(s.points) == 0:
+    bad(f"points must be a non-empty [K, 3], got {s.points.shape}")
+  if not np.all(np.isfinite(s.points)):
+    bad(f"{int(np.sum(~np.isfinite(s.points).all(1)))} non-finite points")
+  if s.depth is not None and (s.depth.shape != (v, h, w) or not np.all(np.isfinite(s.depth))):
+    bad(f"depth must be finite [V, H, W], got {s.depth.shape}")
+  if s.intensity is not None and s.intensity.shape != (len(s.points),):
+    bad(f"intensity must be [K], got {s.intensity.shape}")
+  return s
+
+
+def make_sample(*, images, intrinsics, T_cam0_cami, points, T_cam0_scan, is_metric, dataset,
+                scene, frames, scan_id="", depth=None, intensity=None) -> Sample:
+  """A validated Sample with the schema's dtypes."""
+  f32 = lambda x: None if x is None else np.asarray(x, np.float32)
+  return validate(Sample(
+      np.asarray(images, np.uint8), f32(intrinsics), f32(T_cam0_cami), f32(points),
+      f32(T_cam0_scan), bool(is_metric), dataset, scene, tuple(str(f) for f in frames),
+      scan_id, f32(depth), f32(intensity)))
+
+
+def relative_to_view0(T_world_cami: np.ndarray) -> np.ndarray:
+  """[V, 4, 4] camera-to-world poses -> T_cam0_cami (view 0 becomes the identity)."""
+  T = np.asarray(T_world_cami, np.float64)
+  return np.linalg.inv(T[0])[None] @ T

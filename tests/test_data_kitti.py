@@ -1,0 +1,103 @@
+"""KITTI readers on the shared real frames (object layout) and on an odometry-layout sequence
+written from them."""
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from drs_vpt_jax.data import kitti
+from drs_vpt_jax.data.sample import BadSample
+
+REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
+
+
+def _project(T, K, points):
+  cam = points @ T[:3, :3].T + T[:3, 3]
+  uv = cam[:, :2] / cam[:, 2:]
+  return np.c_[uv[:, 0] * K[0, 0] + K[0, 2], uv[:, 1] * K[1, 1] + K[1, 2]], cam[:, 2]
+
+
+def _inside(sample):
+  uv, z = _project(sample.T_cam0_scan, sample.intrinsics[0], sample.points)
+  h, w = sample.image_hw
+  return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+
+
+@pytest.fixture(scope="module")
+def object_source():
+  return kitti.KittiObject(REAL)
+
+
+def test_real_frames_project_15_to_18_percent(object_source):
+  assert len(object_source) == 3
+  for i in range(3):
+    s = object_source[i]
+    assert s.images.shape[1:] in [(375, 1242, 3), (370, 1224, 3)]
+    frac = float(np.mean(_inside(s)))
+    assert 0.15 <= frac <= 0.18, (s.name, frac)
+
+
+def _odometry_fixture(root):
+  """Sequence 00 in the odometry layout, from the real frames (Tr = R0_rect Tr_velo_to_cam)."""
+  base = os.path.join(root, "sequences", "00")
+  for d in ("image_2", "image_3", "velodyne"):
+    os.makedirs(os.path.join(base, d))
+  for i in range(3):
+    f = f"00000{i}"
+    for cam in (2, 3):  # image_3 is not in the shared set; any image of the right size will do
+      shutil.copy(os.path.join(REAL, "training", "image_2", f + ".png"),
+                  os.path.join(base, f"image_{cam}", f + ".png"))
+    shutil.copy(os.path.join(REAL, "training", "velodyne", f + ".bin"),
+                os.path.join(base, "velodyne", f + ".bin"))
+  c = kitti.KittiObject(REAL).calibration("000000")
+  tr = (kitti._homogeneous(c["R0_rect"]) @ kitti._homogeneous(c["Tr_velo_to_cam"]))[:3]
+  raw = kitti.read_key_values(os.path.join(REAL, "training", "calib", "000000.txt"), "test")
+  with open(os.path.join(base, "calib.txt"), "w") as fh:
+    for k in ("P0", "P1", "P2", "P3"):
+      fh.write(f"{k}: " + " ".join(f"{v:.12e}" for v in raw[k]) + "\n")
+    fh.write("Tr: " + " ".join(f"{v:.12e}" for v in tr.reshape(-1)) + "\n")
+  os.makedirs(os.path.join(root, "poses"))
+  np.savetxt(os.path.join(root, "poses", "00.txt"), np.tile(np.eye(4)[:3].reshape(1, -1), (3, 1)))
+  return raw
+
+
+def test_odometry_layout_pairs_both_cameras(tmp_path, object_source):
+  raw = _odometry_fixture(str(tmp_path))
+  odo = kitti.KittiOdometry(str(tmp_path), sequences=("00",))
+  assert len(odo) == 6 and [odo.index[i][2] for i in range(2)] == [2, 3]
+  obj = object_source[0]
+  tr = np.loadtxt(os.path.join(tmp_path, "sequences", "00", "calib.txt"), usecols=range(1, 13),
+                  skiprows=4).reshape(3, 4)
+  for i, cam in ((0, 2), (1, 3)):
+    s = odo[i]
+    uv, z = _project(s.T_cam0_scan, s.intrinsics[0], s.points)
+    # Where the benchmark's own formula P_c @ Tr @ X puts them.
+    X = np.c_[s.points, np.ones(len(s.points))]
+    ref = X @ (raw[f"P{cam}"].reshape(3, 4) @ kitti._homogeneous(tr)).T
+    front = ref[:, 2] > 0.5
+    err = np.abs(uv[front] - ref[front, :2] / ref[front, 2:]).max()
+    assert err < 0.5, (cam, err)
+  # P2 of the odometry layout equals the object layout's calibration.
+  np.testing.assert_allclose(odo[0].T_cam0_scan, obj.T_cam0_scan, atol=1e-6)
+  assert odo.poses("00").shape == (3, 4, 4)
+
+
+def test_bad_files_name_the_path(tmp_path):
+  _odometry_fixture(str(tmp_path))
+  base = os.path.join(tmp_path, "sequences", "00")
+  odo = kitti.KittiOdometry(str(tmp_path), sequences=("00",))
+  path = os.path.join(base, "velodyne", "000001.bin")
+  data = open(path, "rb").read()
+  open(path, "wb").write(data[:len(data) - 6])  # truncated mid-point
+  with pytest.raises(BadSample, match="000001.bin"):
+    odo[2]
+  open(os.path.join(base, "image_2", "000002.png"), "wb").write(b"not a png")
+  with pytest.raises(BadSample, match="000002.png"):
+    odo[4]
+  os.remove(os.path.join(base, "image_3", "000000.png"))
+  with pytest.raises(BadSample, match="image_3/000000.png"):
+    odo[1]
+  with pytest.raises(BadSample, match="calib.txt"):
+    kitti.KittiOdometry(str(tmp_path), sequences=("07",))
