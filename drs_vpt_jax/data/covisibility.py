@@ -1,0 +1,127 @@
+"""Which views see the same surfaces, how to sample connected view sets, and map-like scans.
+
+  - `overlap(i -> j)`: the fraction of view i's pixels (depth subsampled to a long side of about
+    224) whose back-projected point lands inside view j with matching depth, |z_proj - z_j| <
+    0.1 m + 0.005 z (MapAnything's covisibility test without its log-2 temperature term); the
+    denominator is all pixels of i, MapAnything's "full" mode.
+  - `covisibility_matrix` computes it for every ordered pair of a scene's frames and caches it.
+  - `sample_views` draws N connected views: a depth-first random walk on the symmetrised,
+    self-normalised matrix thresholded at 0.25 (the paper's 25 %), restarting up to 4 times,
+    padding with repeats when the scene is too small; views whose overlap with the scan is below
+    the threshold are never drawn. The first view drawn is view 0.
+  - `aggregate_clouds` merges nearby clouds into one map-like scan (small-scene datasets):
+    each moved into the reference frame, then voxel-downsampled.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import numpy as np
+
+from drs_vpt_jax.data.transforms import voxel_downsample
+
+THRESHOLD = 0.25
+
+
+def subsample_depth(depth: np.ndarray, K: np.ndarray, long_side: int = 224
+                    ) -> tuple[np.ndarray, np.ndarray]:
+  """Every step-th pixel (offset step // 2) and the K of that grid: u' = (u - off) / step."""
+  step = max(1, int(np.ceil(max(depth.shape) / long_side)))
+  off = step // 2
+  K = np.asarray(K, np.float64).copy()
+  K[:2, :2] /= step
+  K[:2, 2] = (K[:2, 2] - off) / step
+  return depth[off::step, off::step], K
+
+
+def overlap(depth_i: np.ndarray, K_i: np.ndarray, T_world_i: np.ndarray, depth_j: np.ndarray,
+            K_j: np.ndarray, T_world_j: np.ndarray) -> float:
+  """Fraction of view i's pixels seen by view j (depths in metres, 0 = invalid)."""
+  h, w = depth_i.shape
+  v, u = np.nonzero(depth_i > 0)
+  z = depth_i[v, u]
+  cam_i = np.stack([(u - K_i[0, 2]) / K_i[0, 0] * z, (v - K_i[1, 2]) / K_i[1, 1] * z, z], 1)
+  T = np.linalg.inv(T_world_j) @ T_world_i
+  cam_j = cam_i @ T[:3, :3].T + T[:3, 3]
+  zj = cam_j[:, 2]
+  front = zj > 1e-6
+  uj = np.round(cam_j[:, 0] / np.where(front, zj, 1) * K_j[0, 0] + K_j[0, 2]).astype(np.int64)
+  vj = np.round(cam_j[:, 1] / np.where(front, zj, 1) * K_j[1, 1] + K_j[1, 2]).astype(np.int64)
+  inside = front & (uj >= 0) & (uj < depth_j.shape[1]) & (vj >= 0) & (vj < depth_j.shape[0])
+  dj = np.zeros_like(zj)
+  dj[inside] = depth_j[vj[inside], uj[inside]]
+  seen = inside & (dj > 0) & (np.abs(zj - dj) < 0.1 + 0.005 * zj)
+  return float(np.sum(seen) / (h * w))
+
+
+def covisibility_matrix(num_frames: int, load: Callable[[int], tuple], cache: str | None = None,
+                        long_side: int = 224) -> np.ndarray:
+  """[F, F] overlap(i -> j); load(i) -> (depth [H, W], K [3, 3], T_world_cam [4, 4]).
+  Cached at `cache` (.npy) when given: a second call reads it."""
+  if cache and os.path.isfile(cache):
+    matrix = np.load(cache)
+    if matrix.shape == (num_frames, num_frames):
+      return matrix
+  views = [subsample_depth(d, K, long_side) + (np.asarray(T, np.float64),)
+           for d, K, T in (load(i) for i in range(num_frames))]
+  matrix = np.array([[overlap(*a, *b) for b in views] for a in views], np.float32)
+  if cache:
+    os.makedirs(os.path.dirname(cache) or ".", exist_ok=True)
+    np.save(cache, matrix)
+  return matrix
+
+
+def adjacency(matrix: np.ndarray, threshold: float = THRESHOLD) -> np.ndarray:
+  """Symmetrised, divided by the self-score, diagonal zeroed, thresholded: [F, F] bool."""
+  sym = (matrix + matrix.T) / 2
+  self_score = np.maximum(np.diagonal(matrix), 1e-8)
+  score = sym / self_score[:, None]
+  np.fill_diagonal(score, 0.0)
+  return score > threshold
+
+
+def sample_views(matrix: np.ndarray, num_views: int, rng: np.random.Generator,
+                 scan_overlap: np.ndarray | None = None, threshold: float = THRESHOLD,
+                 restarts: int = 4) -> list[int]:
+  """num_views frame indices, a connected set where possible; the first is view 0."""
+  allowed = np.ones(len(matrix), bool) if scan_overlap is None else scan_overlap >= threshold
+  if not allowed.any():
+    raise ValueError("no view overlaps the scan enough to be sampled")
+  adj = adjacency(matrix, threshold) & allowed[None] & allowed[:, None]
+  best: list[int] = []
+  explored = np.zeros(len(matrix), bool)
+  for _ in range(restarts + 1):
+    candidates = np.flatnonzero(allowed & ~explored)
+    if not len(candidates):
+      break
+    walk = _random_walk(adj, int(rng.choice(candidates)), num_views, rng)
+    explored[walk] = True
+    if len(walk) > len(best):
+      best = walk
+    if len(best) == num_views:
+      return best
+  return best + [int(i) for i in rng.choice(best, num_views - len(best))]
+
+
+def _random_walk(adj: np.ndarray, start: int, num_views: int, rng: np.random.Generator
+                 ) -> list[int]:
+  visited, stack = [start], [start]
+  while stack and len(visited) < num_views:
+    options = [int(j) for j in np.flatnonzero(adj[stack[-1]]) if j not in visited]
+    if not options:
+      stack.pop()
+      continue
+    nxt = options[int(rng.integers(len(options)))]
+    visited.append(nxt)
+    stack.append(nxt)
+  return visited
+
+
+def aggregate_clouds(clouds: list[np.ndarray], T_ref_cloud: list[np.ndarray], voxel: float,
+                     seed: int = 0) -> np.ndarray:
+  """Clouds [N_k, 3] moved into the reference frame by T_ref_cloud [4, 4], merged, voxelised."""
+  merged = np.concatenate([c.astype(np.float64) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+                           for c, T in zip(clouds, T_ref_cloud)])
+  return merged[voxel_downsample(merged, voxel, seed)].astype(np.float32)

@@ -1,0 +1,74 @@
+"""Procedural synthetic scenes: determinism, geometry consistency, visible shading."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from drs_vpt_jax.data import covisibility, synthetic
+
+CONFIG = synthetic.SyntheticConfig(num_views=3, image_hw=(112, 147), lidar_steps=512,
+                                   map_hw=(60, 80))
+
+
+@pytest.fixture(scope="module", params=[(0, "auto"), (1, "auto"), (2, "lidar"), (3, "map")],
+                ids=["room-map", "street-lidar", "room-lidar", "street-map"])
+def scene(request):
+  seed, scan = request.param
+  config = dataclasses.replace(CONFIG, scan=scan)
+  return seed, config, synthetic.render_sample(seed, config)
+
+
+@pytest.fixture
+def sample(scene):
+  return scene[2]
+
+
+def test_same_seed_same_sample(scene):
+  seed, config, sample = scene
+  again = synthetic.render_sample(seed, config)
+  for field in ("images", "intrinsics", "T_cam0_cami", "points", "T_cam0_scan", "depth"):
+    np.testing.assert_array_equal(getattr(sample, field), getattr(again, field))
+  other = synthetic.render_sample(seed + 2, config)
+  assert not np.array_equal(other.points[:10], sample.points[:10])
+
+
+def test_depth_agrees_with_the_scan_under_the_true_pose(sample):
+  K, (h, w) = sample.intrinsics[0], sample.image_hw
+  cam = sample.points @ sample.T_cam0_scan[:3, :3].T + sample.T_cam0_scan[:3, 3]
+  cam = cam[cam[:, 2] > 0.2]
+  u, v = cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2], cam[:, 1] / cam[:, 2] * K[1, 1] + K[1, 2]
+  inside = (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
+  u, v, z = u[inside], v[inside], cam[inside, 2]
+  assert len(z) > 500
+  # Inverse depth is linear in the image on a plane: interpolate it bilinearly.
+  inv = np.where(sample.depth[0] > 0, 1.0 / np.maximum(sample.depth[0], 1e-6), np.nan)
+  u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+  a, b = u - u0, v - v0
+  interp = ((1 - a) * (1 - b) * inv[v0, u0] + a * (1 - b) * inv[v0, u0 + 1]
+            + (1 - a) * b * inv[v0 + 1, u0] + a * b * inv[v0 + 1, u0 + 1])
+  rel = np.abs(interp * z - 1.0)
+  rel = np.where(np.isnan(rel), np.inf, rel)
+  # Points hidden from the camera (the LiDAR sits 0.4 m higher; the map sees behind furniture)
+  # and points on depth edges disagree; the rest agree to float32 ray-casting precision.
+  assert np.median(rel) < 1e-3 and np.mean(rel < 0.01) > 0.6
+
+
+def test_views_are_covisible_and_shaded(sample):
+  K = sample.intrinsics[0]
+  for i in range(1, sample.num_views):
+    T_0i = sample.T_cam0_cami[i]
+    assert covisibility.overlap(sample.depth[i], K, T_0i, sample.depth[0], K, np.eye(4)) >= 0.25
+  for image in sample.images:
+    assert image.std() > 15  # not blank
+    grey = image.mean(-1)
+    assert np.mean(np.abs(np.diff(grey, axis=1)) > 2) > 0.005  # texture and object edges
+    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 20  # shaded faces, not flat colours
+
+
+def test_splits_are_disjoint():
+  train = synthetic.SyntheticScenes(CONFIG, "train", size=10)
+  held = synthetic.SyntheticScenes(CONFIG, "heldout", size=10)
+  assert held.first_seed >= train.first_seed + 10
+  with pytest.raises(ValueError):
+    synthetic.SyntheticScenes(CONFIG, "test")
