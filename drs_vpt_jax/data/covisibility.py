@@ -20,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 
+from drs_vpt_jax.data.depth_maps import back_project
 from drs_vpt_jax.data.transforms import voxel_downsample
 
 THRESHOLD = 0.25
@@ -40,9 +41,7 @@ def overlap(depth_i: np.ndarray, K_i: np.ndarray, T_world_i: np.ndarray, depth_j
             K_j: np.ndarray, T_world_j: np.ndarray) -> float:
   """Fraction of view i's pixels seen by view j (depths in metres, 0 = invalid)."""
   h, w = depth_i.shape
-  v, u = np.nonzero(depth_i > 0)
-  z = depth_i[v, u]
-  cam_i = np.stack([(u - K_i[0, 2]) / K_i[0, 0] * z, (v - K_i[1, 2]) / K_i[1, 1] * z, z], 1)
+  cam_i = back_project(depth_i, K_i)
   T = np.linalg.inv(T_world_j) @ T_world_i
   cam_j = cam_i @ T[:3, :3].T + T[:3, 3]
   zj = cam_j[:, 2]

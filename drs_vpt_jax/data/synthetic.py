@@ -23,6 +23,7 @@ import dataclasses
 import numpy as np
 
 from drs_vpt_jax.data import covisibility
+from drs_vpt_jax.data.depth_maps import back_project
 from drs_vpt_jax.data.sample import Sample, make_sample, relative_to_view0
 from drs_vpt_jax.utils.o3d import import_open3d
 
@@ -281,11 +282,7 @@ def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndar
   low, high = T0[:3, 3] - [1.5, 1.5, 0.2], T0[:3, 3] + [1.5, 1.5, 0.2]
   for yaw in np.linspace(-np.pi, np.pi, config.map_views, endpoint=False) + rng.uniform(0, 1):
     T = look_at(free_position(rng, prims, low, high), yaw, -0.2)
-    _, depth = r.view(T, K, config.map_hw)
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u]
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    clouds.append(cam @ T[:3, :3].T + T[:3, 3])
+    clouds.append(back_project(r.view(T, K, config.map_hw)[1], K, T))
   c, s = np.cos(a := rng.uniform(-np.pi, np.pi)), np.sin(a)
   T_world_map = np.eye(4)
   T_world_map[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]

@@ -91,3 +91,24 @@ def prepare_batch(points: list[np.ndarray], *, num_tokens: int, token_order: str
   built = [build_scan(p, seed=s, **build) for p, s in zip(points, seeds)]
   caps = common_caps(built, buckets)
   return st.stack_padded([pad_scan(b, caps, num_tokens, token_order) for b in built])
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanBuilder:
+  """The model's host-side scan preparation, split for data pipelines: `build` per sample (in
+  a worker), `pad` per batch (common caps). Picklable; carries only settings."""
+  num_tokens: int
+  token_order: str = "hilbert"
+  grid_size: float | None = None  # None: adaptive (5 mm - 10 cm, median-NN if not metric)
+  buckets: tuple[int, ...] = st.BUCKETS
+
+  def build(self, points: np.ndarray, *, is_metric: bool = True, seed: int = 0,
+            sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> BuiltScan:
+    points = check_points(points)
+    normals = features.estimate_normals(points, sensor_origin=sensor_origin)
+    return build_scan(points, is_metric=is_metric, grid_size=self.grid_size, normals=normals,
+                      seed=seed)
+
+  def pad(self, built: list[BuiltScan]) -> dict[str, np.ndarray]:
+    caps = common_caps(built, self.buckets)
+    return st.stack_padded([pad_scan(b, caps, self.num_tokens, self.token_order) for b in built])
