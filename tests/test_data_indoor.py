@@ -345,3 +345,21 @@ def test_warp_depth_is_a_pixel_remap():
   out = warp_depth(depth, K, shifted, (3, 4))
   np.testing.assert_array_equal(out[:, 1:], depth[:, :3])
   np.testing.assert_array_equal(out[:, 0], 0)
+
+
+def test_covisible_view_sets_on_real_frames(kitchen, tmp_path):
+  from drs_vpt_jax.data.covisibility import CovisibleSets, adjacency
+  ds = SevenScenes(kitchen, "redkitchen", cache_dir=str(tmp_path))
+  cache = str(tmp_path / "covis.npy")
+  sets = CovisibleSets(ds, num_views=3, split="train", seed=1, cache=cache)
+  assert sets.matrix.shape == (30, 30) and os.path.isfile(cache)
+  # Consecutive Kinect frames overlap strongly; the matrix says so.
+  assert np.median(np.diagonal(sets.matrix, 1) / np.diagonal(sets.matrix)[:-1]) > 0.8
+  adj = adjacency(sets.matrix)
+  for i in (0, 7):
+    s = sets[i]
+    ids = [int(f[-6:]) - 150 for f in s.frames]
+    assert s.num_views == 3 and len(set(ids)) == 3
+    assert all(adj[a].any() for a in ids)
+    again = sets[i]
+    assert again.frames == s.frames

@@ -72,3 +72,15 @@ def test_splits_are_disjoint():
   assert held.first_seed >= train.first_seed + 10
   with pytest.raises(ValueError):
     synthetic.SyntheticScenes(CONFIG, "test")
+
+
+def test_scan_normals_are_unit_and_face_the_sensor(sample):
+  n = sample.normals
+  np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+  # Every scan point was seen from a viewpoint on the normal's side: its normal never points
+  # away from every camera; check against camera 0 for the points camera 0 sees head-on.
+  T = sample.T_cam0_scan
+  cam = sample.points @ T[:3, :3].T + T[:3, 3]
+  n_cam = n @ T[:3, :3].T
+  facing = np.sum(n_cam * -cam, 1) / np.linalg.norm(cam, axis=1)
+  assert np.mean(facing > 0) > 0.5

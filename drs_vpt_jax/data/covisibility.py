@@ -124,3 +124,24 @@ def aggregate_clouds(clouds: list[np.ndarray], T_ref_cloud: list[np.ndarray], vo
   merged = np.concatenate([c.astype(np.float64) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
                            for c, T in zip(clouds, T_ref_cloud)])
   return merged[voxel_downsample(merged, voxel, seed)].astype(np.float32)
+
+
+class CovisibleSets:
+  """Random-access source of N-view samples of one posed-depth scene (depth_maps.PosedDepthScene):
+  item i is a connected set drawn by `sample_views` with the generator seeded by (seed, i), the
+  scan the scene's map. The covisibility of the split's frames is computed once and cached."""
+
+  def __init__(self, scene, num_views: int, split: str = "train", seed: int = 0,
+               cache: str | None = None, long_side: int = 224):
+    self.scene, self.num_views, self.seed = scene, num_views, seed
+    self.frames = scene.frames(split)
+    views = lambda k: (lambda v: (v.depth, v.K, v.T_world_cam))(scene.view(self.frames[k]))
+    self.matrix = covisibility_matrix(len(self.frames), views, cache, long_side)
+
+  def __len__(self) -> int:
+    return len(self.frames)
+
+  def __getitem__(self, i: int):
+    rng = np.random.default_rng([self.seed, int(i)])
+    chosen = sample_views(self.matrix, self.num_views, rng)
+    return self.scene.sample([self.frames[k] for k in chosen])

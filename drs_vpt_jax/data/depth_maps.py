@@ -70,7 +70,7 @@ def back_project(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray | Non
   return p @ T[:3, :3].T + T[:3, 3]
 
 
-def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
   """int64 [N] keys packing the voxel index of points [N, 3] (21 bits per axis)."""
   index = np.floor(points / voxel).astype(np.int64)
   half = 1 << (_BITS - 1)
@@ -103,7 +103,7 @@ class VoxelMap:
     points = np.asarray(points, np.float64).reshape(-1, 3)
     if len(points) == 0:
       return
-    part = _merge(_voxel_keys(points, self.voxel), points, np.ones(len(points)))
+    part = _merge(voxel_keys(points, self.voxel), points, np.ones(len(points)))
     self._parts.append(part)
     self._pending += len(part[0])
     if self._pending > _REDUCE_AT and len(self._parts) > 1:

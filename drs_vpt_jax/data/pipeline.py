@@ -37,7 +37,7 @@ class Source(Protocol):
 
 class Builder(Protocol):
   def build(self, points: np.ndarray, *, is_metric: bool, seed: int,
-            sensor_origin: tuple[float, float, float]) -> Any: ...
+            sensor_origin: tuple[float, float, float], normals: np.ndarray | None) -> Any: ...
   def pad(self, built: list) -> dict[str, np.ndarray]: ...
 
 
@@ -105,8 +105,10 @@ class ToExample(grain.transforms.RandomMap):
           sample.points, c.voxel, int(rng.integers(1 << 31))))
     keep, mask = transforms.sample_points(len(sample.points), c.point_budget, rng)
     points = np.where(mask[:, None], sample.points[keep], 0.0).astype(np.float32)
+    normals = None if sample.normals is None else sample.normals[keep][mask]
     built = self.builder.build(points[mask], is_metric=sample.is_metric,
-                               seed=int(rng.integers(1 << 31)), sensor_origin=tuple(origin))
+                               seed=int(rng.integers(1 << 31)), sensor_origin=tuple(origin),
+                               normals=normals)
     depth = sample.depth if sample.depth is not None else np.zeros(
         (sample.num_views,) + c.image_hw, np.float32)
     return {"images": sample.images, "intrinsics": sample.intrinsics,

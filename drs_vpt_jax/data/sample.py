@@ -14,6 +14,8 @@ truth. Frames and units (DESIGN.md conventions):
   dataset, scene                    names; frames: one id per view (tuple of V strings)
   depth         float32 [V, H, W]   optional ground-truth depth along z in metres, 0 = invalid
   intensity     float32 [K]         optional per-point reflectance
+  normals       float32 [K, 3]      optional unit surface normals in the scan frame (known for
+                                    rendered scans; otherwise the scan builder estimates them)
   scan_id       str                 id of the scan (a sweep's frame, or the map's name)
 
 `validate` checks shapes, dtypes, finiteness and rigidity and raises `BadSample` naming the
@@ -45,6 +47,7 @@ class Sample:
   scan_id: str = ""
   depth: np.ndarray | None = None
   intensity: np.ndarray | None = None
+  normals: np.ndarray | None = None
 
   @property
   def name(self) -> str:
@@ -100,17 +103,20 @@ def validate(s: Sample) -> Sample:
     bad(f"depth must be finite [V, H, W], got {s.depth.shape}")
   if s.intensity is not None and s.intensity.shape != (len(s.points),):
     bad(f"intensity must be [K], got {s.intensity.shape}")
+  if s.normals is not None and (s.normals.shape != s.points.shape or
+                                not np.all(np.isfinite(s.normals))):
+    bad(f"normals must be finite [K, 3], got {s.normals.shape}")
   return s
 
 
 def make_sample(*, images, intrinsics, T_cam0_cami, points, T_cam0_scan, is_metric, dataset,
-                scene, frames, scan_id="", depth=None, intensity=None) -> Sample:
+                scene, frames, scan_id="", depth=None, intensity=None, normals=None) -> Sample:
   """A validated Sample with the schema's dtypes."""
   f32 = lambda x: None if x is None else np.asarray(x, np.float32)
   return validate(Sample(
       np.asarray(images, np.uint8), f32(intrinsics), f32(T_cam0_cami), f32(points),
       f32(T_cam0_scan), bool(is_metric), dataset, scene, tuple(str(f) for f in frames),
-      scan_id, f32(depth), f32(intensity)))
+      scan_id, f32(depth), f32(intensity), f32(normals)))
 
 
 def relative_to_view0(T_world_cami: np.ndarray) -> np.ndarray:

@@ -157,39 +157,47 @@ class Renderer:
       self.scene.add_triangles(_mesh(p))
 
   def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+    """t_hit, geometry_ids and normals (world frame, flipped to face the ray's origin)."""
     rays = np.concatenate([origins, directions], -1).astype(np.float32)
     out = self.scene.cast_rays(self.o3d.core.Tensor(rays))
-    return {k: out[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_normals")}
+    hit = {k: out[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_normals")}
+    n = hit.pop("primitive_normals")
+    hit["normals"] = np.where(np.sum(n * directions, -1, keepdims=True) > 0, -n, n)
+    return hit
 
-  def view(self, T_world_cam: np.ndarray, K: np.ndarray, hw: tuple[int, int]
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """(uint8 image [H, W, 3], z-depth [H, W], 0 where nothing is hit)."""
+  def view(self, T_world_cam: np.ndarray, K: np.ndarray, hw: tuple[int, int], shade: bool = True
+           ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """(uint8 image [H, W, 3] or None if not shade, z-depth [H, W] (0 where nothing is hit),
+    world normals [H, W, 3])."""
     h, w = hw
-    v, u = np.mgrid[:h, :w]
+    v, u = np.mgrid[:h, :w].astype(np.float32)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
-    d_world = d_cam @ T_world_cam[:3, :3].T  # z = 1 in the camera: t_hit is the z-depth
-    hit = self.cast(np.broadcast_to(T_world_cam[:3, 3], d_world.shape), d_world)
-    depth = np.where(np.isfinite(hit["t_hit"]), hit["t_hit"], 0.0)
-    points = T_world_cam[:3, 3] + d_world * depth[..., None]
-    return self._shade(hit, points, depth > 0, v), depth.astype(np.float32)
+    R, origin = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
+    d_world = d_cam.astype(np.float32) @ R.T  # z = 1 in the camera: t_hit is the z-depth
+    hit = self.cast(np.broadcast_to(origin, d_world.shape), d_world)
+    depth = np.where(np.isfinite(hit["t_hit"]), hit["t_hit"], np.float32(0.0))
+    points = origin + d_world * depth[..., None]
+    image = self._shade(hit, points, depth > 0, v) if shade else None
+    return image, depth.astype(np.float32), hit["normals"]
 
   def _shade(self, hit, points, valid, rows) -> np.ndarray:
     ids = np.where(valid, hit["geometry_ids"], 0).astype(np.int64)
-    colour = np.stack([p.colour for p in self.prims])[ids]
-    freq = np.array([p.texture for p in self.prims])[ids]
+    colour = np.stack([p.colour for p in self.prims]).astype(np.float32)[ids]
+    freq = np.array([p.texture for p in self.prims], np.float32)[ids]
     cells = np.floor(points * freq[..., None]).astype(np.int64).sum(-1) % 2
     texture = np.where(freq > 0, 0.65 + 0.35 * cells, 1.0)
-    to_light = self.light - points
+    to_light = self.light.astype(np.float32) - points
     dist = np.linalg.norm(to_light, axis=-1, keepdims=True)
-    lambert = np.abs(np.sum(hit["primitive_normals"] * to_light / np.maximum(dist, 1e-6), -1))
+    lambert = np.abs(np.sum(hit["normals"] * to_light / np.maximum(dist, 1e-6), -1))
     lambert = lambert / (1.0 + (dist[..., 0] / self.falloff)**2)
     rgb = colour * texture[..., None] * (0.25 + 0.75 * lambert)[..., None]
-    sky = np.stack([0.55 + 0.3 * rows / rows.max(), 0.7 + 0.2 * rows / rows.max(),
-                    np.full(rows.shape, 0.95)], -1)
+    r = rows / max(rows.max(), 1.0)
+    sky = np.stack([0.55 + 0.3 * r, 0.7 + 0.2 * r, np.full(rows.shape, 0.95, np.float32)], -1)
     return (np.clip(np.where(valid[..., None], rgb, sky), 0, 1) * 255).astype(np.uint8)
 
-  def lidar(self, T_world_lidar: np.ndarray, beams: int, steps: int) -> np.ndarray:
-    """Hits of a spinning LiDAR in its own frame [N, 3]."""
+  def lidar(self, T_world_lidar: np.ndarray, beams: int, steps: int
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Hits of a spinning LiDAR and their normals, in its own frame: ([N, 3], [N, 3])."""
     elev = np.deg2rad(np.linspace(-25.0, 3.0, beams))[:, None]
     azim = np.linspace(-np.pi, np.pi, steps, endpoint=False)[None]
     d = np.stack(np.broadcast_arrays(np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
@@ -197,7 +205,8 @@ class Renderer:
     hit = self.cast(np.broadcast_to(T_world_lidar[:3, 3], d.shape), d @ T_world_lidar[:3, :3].T)
     t = hit["t_hit"]
     keep = np.isfinite(t) & (t < 120.0)
-    return (d[keep] * t[keep, None]).astype(np.float32)
+    normals = hit["normals"][keep] @ T_world_lidar[:3, :3]  # world -> LiDAR frame
+    return (d[keep] * t[keep, None]).astype(np.float32), normals.astype(np.float32)
 
 
 def _intrinsics(hw: tuple[int, int], fov_deg: float) -> np.ndarray:
@@ -242,15 +251,15 @@ def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sam
     T_world_scan[:3, :3] = look_at(np.zeros(3), np.arctan2(T0[1, 2], T0[0, 2]))[:3, :3] @ \
         np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]])  # LiDAR x forward, y left, z up
     T_world_scan[:3, 3] = T0[:3, 3] + np.array([0.0, 0.0, 0.4])
-    points = r.lidar(T_world_scan, config.lidar_beams, config.lidar_steps)
+    points, normals = r.lidar(T_world_scan, config.lidar_beams, config.lidar_steps)
   else:
-    T_world_scan, points = _map_cloud(r, prims, T0, rng, config)
+    T_world_scan, points, normals = _map_cloud(r, prims, T0, rng, config)
   return make_sample(
       images=np.stack([v[0] for v in views]), intrinsics=np.broadcast_to(K, (config.num_views, 3, 3)),
       T_cam0_cami=relative_to_view0(np.stack(poses)), points=points,
       T_cam0_scan=np.linalg.inv(T0) @ T_world_scan, is_metric=True, dataset=DATASET,
       scene=f"{kind}-{seed}", frames=tuple(str(i) for i in range(config.num_views)),
-      scan_id=f"{kind}-{seed}", depth=np.stack([v[1] for v in views]))
+      scan_id=f"{kind}-{seed}", depth=np.stack([v[1] for v in views]), normals=normals)
 
 
 def _covisible_view(r: Renderer, kind: str, prims, T0, depth0, K, config, rng, attempts=10):
@@ -274,22 +283,25 @@ def _covisible_view(r: Renderer, kind: str, prims, T0, depth0, K, config, rng, a
   return best[1], best[2]
 
 
-def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndarray]:
+def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Back-projected depth of `map_views` viewpoints within 1.5 m of camera 0 looking all
   around, in a map frame rigidly offset from the world."""
   K = _intrinsics(config.map_hw, 90.0)
-  clouds = []
+  clouds, normals = [], []
   low, high = T0[:3, 3] - [1.5, 1.5, 0.2], T0[:3, 3] + [1.5, 1.5, 0.2]
   for yaw in np.linspace(-np.pi, np.pi, config.map_views, endpoint=False) + rng.uniform(0, 1):
     T = look_at(free_position(rng, prims, low, high), yaw, -0.2)
-    clouds.append(back_project(r.view(T, K, config.map_hw)[1], K, T))
+    _, depth, n = r.view(T, K, config.map_hw, shade=False)
+    clouds.append(back_project(depth, K, T))
+    normals.append(n[depth > 0])  # row-major, as back_project
   c, s = np.cos(a := rng.uniform(-np.pi, np.pi)), np.sin(a)
   T_world_map = np.eye(4)
   T_world_map[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
   T_world_map[:3, 3] = rng.uniform(-5, 5, 3)
   world = np.concatenate(clouds)
   inv = np.linalg.inv(T_world_map)
-  return T_world_map, (world @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+  return (T_world_map, (world @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32),
+          (np.concatenate(normals) @ inv[:3, :3].T).astype(np.float32))
 
 
 class SyntheticScenes:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drs_vpt_jax.data.depth_maps import voxel_keys
 from drs_vpt_jax.data.sample import Sample
 
 PATCH = 14
@@ -61,6 +62,8 @@ def resize_and_crop(sample: Sample, size: tuple[int, int], rng: np.random.Genera
   (centred, or at a random offset if rng). Intrinsics and depth follow."""
   h, w = sample.image_hw
   extra = int(rng.integers(0, jitter + 1)) if (rng is not None and jitter) else 0
+  if (h, w) == tuple(size) and not extra:
+    return sample
   scale = max((size[0] + extra) / h, (size[1] + extra) / w)
   new_h, new_w = max(size[0], round(h * scale)), max(size[1], round(w * scale))
   sx, sy = new_w / w, new_h / h
@@ -85,9 +88,9 @@ def voxel_downsample(points: np.ndarray, grid: float, seed: int = 0) -> np.ndarr
   """Indices of one random point per occupied voxel of size `grid` (metres), sorted."""
   if not grid > 0:
     raise ValueError(f"voxel size must be positive, got {grid}")
-  keys = np.floor(np.asarray(points, np.float64) / grid).astype(np.int64)
+  keys = voxel_keys(np.asarray(points, np.float64), grid)
   order = np.random.default_rng(seed).permutation(len(points))
-  _, first = np.unique(keys[order], axis=0, return_index=True)
+  _, first = np.unique(keys[order], return_index=True)
   return np.sort(order[first])
 
 
@@ -103,8 +106,9 @@ def sample_points(num_points: int, budget: int, rng: np.random.Generator
 
 def subset(sample: Sample, index: np.ndarray) -> Sample:
   """The sample with only the scan points `index`."""
-  intensity = None if sample.intensity is None else sample.intensity[index]
-  return sample.replace(points=sample.points[index], intensity=intensity)
+  pick = lambda x: None if x is None else x[index]
+  return sample.replace(points=sample.points[index], intensity=pick(sample.intensity),
+                        normals=pick(sample.normals))
 
 
 def _rotation_y(angle: float) -> np.ndarray:
@@ -139,7 +143,9 @@ def move_scan(sample: Sample, A: np.ndarray) -> Sample:
   A = np.asarray(A, np.float64)
   points = sample.points.astype(np.float64) @ A[:3, :3].T + A[:3, 3]
   T = sample.T_cam0_scan.astype(np.float64) @ np.linalg.inv(A)
-  return sample.replace(points=points.astype(np.float32), T_cam0_scan=T.astype(np.float32))
+  normals = None if sample.normals is None else (sample.normals @ A[:3, :3].T).astype(np.float32)
+  return sample.replace(points=points.astype(np.float32), T_cam0_scan=T.astype(np.float32),
+                        normals=normals)
 
 
 def perturb_scan(sample: Sample, rng: np.random.Generator, max_translation: float = 10.0,

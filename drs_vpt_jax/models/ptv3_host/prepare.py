@@ -103,9 +103,12 @@ class ScanBuilder:
   buckets: tuple[int, ...] = st.BUCKETS
 
   def build(self, points: np.ndarray, *, is_metric: bool = True, seed: int = 0,
-            sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> BuiltScan:
+            sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+            normals: np.ndarray | None = None) -> BuiltScan:
+    """normals [N, 3] if known (e.g. rendered), else estimated facing `sensor_origin`."""
     points = check_points(points)
-    normals = features.estimate_normals(points, sensor_origin=sensor_origin)
+    if normals is None:
+      normals = features.estimate_normals(points, sensor_origin=sensor_origin)
     return build_scan(points, is_metric=is_metric, grid_size=self.grid_size, normals=normals,
                       seed=seed)
 
