@@ -1,5 +1,5 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
-# make train  runs the main job on the embedded synthetic default (today: the alignment demo)
+# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~10 min)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # torch extra from pulling a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install test train bench clean
+.PHONY: install test train demo bench clean
 
 install: $(STAMP)
 
@@ -25,6 +25,10 @@ test: $(STAMP)
 	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
 train: $(STAMP)
+	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
+	    --workdir out/train_synthetic
+
+demo: $(STAMP)
 	$(PY) -m drs_vpt_jax.align.demo --out=out/align_demo
 
 bench: $(STAMP)

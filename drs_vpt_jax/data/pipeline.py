@@ -49,6 +49,7 @@ class PipelineConfig:
   voxel: float | None = None  # a fixed voxel before the budget (e.g. 0.1 m for KITTI)
   perturbation: str = "wide_baseline"  # "none" | "wide_baseline" | "so3"
   max_translation: float = 10.0  # metres, for the perturbation
+  max_yaw_deg: float = 180.0  # the protocol's full turn; smaller for easy curricula
   random_crop: bool = True  # training: random crop offsets; False: centred (evaluation)
   seed: int = 0
   epochs: int | None = None  # None: repeat forever
@@ -96,7 +97,8 @@ class ToExample(grain.transforms.RandomMap):
     c = self.config
     origin = np.zeros(3)
     if c.perturbation != "none":
-      P = transforms.wide_baseline_perturbation(rng, c.max_translation, c.perturbation == "so3")
+      P = transforms.wide_baseline_perturbation(rng, c.max_translation, c.perturbation == "so3",
+                                                np.deg2rad(c.max_yaw_deg))
       A = P @ sample.T_cam0_scan.astype(np.float64)
       sample, origin = transforms.move_scan(sample, A), A[:3, 3]
     sample = transforms.resize_and_crop(sample, c.image_hw, rng if c.random_crop else None)
@@ -117,7 +119,7 @@ class ToExample(grain.transforms.RandomMap):
             "T_cam0_scan": sample.T_cam0_scan, "is_metric": np.asarray(sample.is_metric),
             "points": points, "point_mask": mask, "skipped": np.asarray(skipped, np.int32),
             "dataset_id": np.asarray(dataset_id, np.int32),
-            "index": np.asarray(index, np.int64), "_built": built}
+            "index": np.asarray(index, np.int32), "_built": built}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -129,11 +129,11 @@ def _uniform_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def wide_baseline_perturbation(rng: np.random.Generator, max_translation: float = 10.0,
-                               full_so3: bool = False) -> np.ndarray:
-  """P [4, 4] acting on camera-frame points: t = (U(-m, m), 0, U(-m, m)), yaw U(-pi, pi) about
-  camera y (or a uniform rotation if full_so3)."""
+                               full_so3: bool = False, max_yaw: float = np.pi) -> np.ndarray:
+  """P [4, 4] acting on camera-frame points: t = (U(-m, m), 0, U(-m, m)), yaw U(-max_yaw,
+  max_yaw) about camera y (the protocol: pi), or a uniform rotation if full_so3."""
   P = np.eye(4)
-  P[:3, :3] = _uniform_rotation(rng) if full_so3 else _rotation_y(rng.uniform(-np.pi, np.pi))
+  P[:3, :3] = _uniform_rotation(rng) if full_so3 else _rotation_y(rng.uniform(-max_yaw, max_yaw))
   P[0, 3], P[2, 3] = rng.uniform(-max_translation, max_translation, 2)
   return P
 
@@ -149,7 +149,7 @@ def move_scan(sample: Sample, A: np.ndarray) -> Sample:
 
 
 def perturb_scan(sample: Sample, rng: np.random.Generator, max_translation: float = 10.0,
-                 full_so3: bool = False) -> Sample:
+                 full_so3: bool = False, max_yaw: float = np.pi) -> Sample:
   """The protocol's perturbation: the scan becomes P (T p), so the ground truth is P^-1."""
-  P = wide_baseline_perturbation(rng, max_translation, full_so3)
+  P = wide_baseline_perturbation(rng, max_translation, full_so3, max_yaw)
   return move_scan(sample, P @ sample.T_cam0_scan.astype(np.float64))

@@ -35,6 +35,7 @@ from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
 from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
 from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
 from drs_vpt_jax.models.vit import VARIANTS, DinoV2, ViTConfig
+from drs_vpt_jax.utils.config import replace_nested
 from drs_vpt_jax.utils.tree import flat_shapes
 
 Array = jax.Array
@@ -45,6 +46,9 @@ class DRSVPTConfig:
   encoder: ViTConfig = VARIANTS["L"]
   encoder_frozen: bool = True
   sonata: PTv3Config = PTv3Config()
+  # Stop gradients at Sonata's output (keep the point encoder fixed). Its backward, the
+  # scatter-adds of its neighbour and patch gathers, is two thirds of a CPU train step.
+  sonata_frozen: bool = False
   trunk: TrunkConfig = TrunkConfig()
   dpt: DPTConfig = DPTConfig()
   pose_width: int = 784
@@ -90,10 +94,11 @@ PRESETS = {
 }
 
 
-def preset(name: str) -> DRSVPTConfig:
+def preset(name: str, overrides: dict | None = None) -> DRSVPTConfig:
+  """A preset, optionally with nested overrides ({"trunk": {"remat": "dots"}, ...})."""
   if name not in PRESETS:
     raise ValueError(f"unknown model preset {name!r}; expected one of {sorted(PRESETS)}")
-  return PRESETS[name]
+  return replace_nested(PRESETS[name], overrides or {})
 
 
 class ViewOutputs(NamedTuple):
@@ -194,7 +199,8 @@ class DRSVPT(nn.Module):
   def _encode_scan(self, scan: dict[str, Array], deterministic: bool) -> Array:
     run = nn.vmap(lambda m, f, s: m(f, s, deterministic)[0], variable_axes={"params": None},
                   split_rngs={"params": False, "dropout": True})
-    return run(Sonata(self.config.sonata, name="sonata"), scan["feat"], scan)
+    features = run(Sonata(self.config.sonata, name="sonata"), scan["feat"], scan)
+    return jax.lax.stop_gradient(features) if self.config.sonata_frozen else features
 
   def _image_heads(self, hooks: tuple[Array, ...], image_hw: tuple[int, int]):
     c = self.config

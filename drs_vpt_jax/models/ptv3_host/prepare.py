@@ -93,14 +93,27 @@ def prepare_batch(points: list[np.ndarray], *, num_tokens: int, token_order: str
   return st.stack_padded([pad_scan(b, caps, num_tokens, token_order) for b in built])
 
 
+def worst_case_caps(max_points: int, num_stages: int = st.NUM_STAGES) -> tuple[int, ...]:
+  """Caps that hold any cloud of at most max_points raw points at every stage (pooling never
+  adds points): one static shape for a whole pipeline."""
+  return (st.stage_cap(max_points),) * num_stages
+
+
 @dataclasses.dataclass(frozen=True)
 class ScanBuilder:
   """The model's host-side scan preparation, split for data pipelines: `build` per sample (in
-  a worker), `pad` per batch (common caps). Picklable; carries only settings."""
+  a worker), `pad` per batch. Picklable; carries only settings.
+
+  caps: fixed per-stage caps, so that every batch has one shape and the train step compiles
+  once (`worst_case_caps(point_budget)` always fits); None pads each batch to its own common
+  caps from the bucket ladder (fewer rows, but one program per distinct caps). A cloud that
+  overflows fixed caps is thinned (every other point, repeatedly) until it fits.
+  """
   num_tokens: int
   token_order: str = "hilbert"
   grid_size: float | None = None  # None: adaptive (5 mm - 10 cm, median-NN if not metric)
   buckets: tuple[int, ...] = st.BUCKETS
+  caps: tuple[int, ...] | None = None
 
   def build(self, points: np.ndarray, *, is_metric: bool = True, seed: int = 0,
             sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -109,9 +122,14 @@ class ScanBuilder:
     points = check_points(points)
     if normals is None:
       normals = features.estimate_normals(points, sensor_origin=sensor_origin)
-    return build_scan(points, is_metric=is_metric, grid_size=self.grid_size, normals=normals,
-                      seed=seed)
+    while True:
+      built = build_scan(points, is_metric=is_metric, grid_size=self.grid_size,
+                         normals=normals, seed=seed)
+      sizes = [s.size for s in built.cloud.stages]
+      if self.caps is None or all(n <= c for n, c in zip(sizes, self.caps)):
+        return built
+      points, normals = points[::2], normals[::2]
 
   def pad(self, built: list[BuiltScan]) -> dict[str, np.ndarray]:
-    caps = common_caps(built, self.buckets)
+    caps = self.caps or common_caps(built, self.buckets)
     return st.stack_padded([pad_scan(b, caps, self.num_tokens, self.token_order) for b in built])

@@ -1,0 +1,96 @@
+r"""Training configs: the paper's mix (`full`) and the embedded synthetic default (`synthetic`).
+
+  python -m drs_vpt_jax.train --config configs/mix.py:synthetic --workdir out/train_synthetic
+  python -m drs_vpt_jax.train --config configs/mix.py:full --workdir gs://bucket/run \
+      --config.init.mapanything=weights/ma_v1 --config.init.sonata=weights/sonata
+
+`synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points and an
+easy perturbation: yaw within 20 degrees and 1 m on the camera's x-z plane) and, with no
+pretrained weights here, trains the image encoder too (Sonata stays fixed, see below). `full` is the paper's recipe: ViT-L +
+Sonata + the 24-block trunk initialised from MapAnything V1 and Sonata, 4 views at 518 long
+side, 50k points, the wide-baseline perturbation, bf16 compute, FSDP over the trunk.
+"""
+
+import ml_collections
+from ml_collections import config_dict
+
+
+def _base() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.model = dict(preset="full", overrides={})
+  c.init = dict(mapanything=config_dict.placeholder(str), dinov2=config_dict.placeholder(str),
+                sonata=config_dict.placeholder(str))
+  c.data = dict(
+      sources={}, weights={},
+      pipeline=dict(batch_size=1, image_hw=(392, 518), point_budget=50_000, voxel=None,
+                    perturbation="wide_baseline", max_translation=10.0, max_yaw_deg=180.0,
+                    random_crop=True, num_workers=4, skip_bad=True),
+      grid_size=config_dict.placeholder(float))  # None: adaptive (5 mm - 10 cm)
+  c.eval = dict(sources={}, every=5000, batches=50, batch_size=1)
+  c.optim = dict(lr=2e-4, warmup_steps=2000, total_steps=200_000, min_lr_ratio=1e-3,
+                 weight_decay=0.05, clip_norm=1.0, frozen=[r"^encoder/"],
+                 groups=[[r"^sonata/", 0.1], [r"^trunk/pairs_", 0.5]])
+  c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0)
+  c.mesh = dict(data=-1, fsdp=1, rules=[])
+  c.train = dict(steps=200_000, log_every=50, checkpoint_every=2000, keep=3, keep_best=1,
+                 nan_limit=20, peak_flops_per_device=config_dict.placeholder(float))
+  return c
+
+
+def _full(c: ml_collections.ConfigDict) -> None:
+  c.model.overrides = {"dtype": "bfloat16", "sonata": {"dtype": "bfloat16", "remat": True},
+                       "trunk": {"dtype": "bfloat16", "remat": "dots_no_batch",
+                                 "attention_impl": "cudnn"},
+                       "align": {"batch_mode": "vmap"}}
+  root = "/data"  # each dataset's root; override per cluster (--config.data.sources.kitti.root=)
+  c.data.sources = {
+      "kitti": dict(kind="kitti_odometry", root=f"{root}/kitti_odometry",
+                    sequences=["00", "01", "02", "03", "04", "05", "06", "07", "08"]),
+      "nuscenes": dict(kind="nuscenes", root=f"{root}/nuscenes", version="v1.0-trainval"),
+      "sevenscenes": dict(kind="sevenscenes", root=f"{root}/7scenes", scene="redkitchen",
+                          split="train", num_views=4),
+      "synthetic": dict(kind="synthetic", scenes=dict(num_views=4, image_hw=[392, 518]),
+                        size=1_000_000),
+  }
+  c.data.weights = {"kitti": 3.0, "nuscenes": 3.0, "sevenscenes": 1.0, "synthetic": 1.0}
+  c.data.pipeline.batch_size = 2  # per host
+  c.mesh = dict(data=-1, fsdp=8, rules=[[r"^trunk/pairs_.*kernel$", "fsdp"],
+                                        [r"^encoder/blocks_.*kernel$", "fsdp"],
+                                        [r"^sonata/.*kernel$", "fsdp"]])
+  c.eval.sources = {"kitti_09": dict(kind="kitti_odometry", root=f"{root}/kitti_odometry",
+                                     sequences=["09", "10"])}
+
+
+def _synthetic(c: ml_collections.ConfigDict) -> None:
+  # No pretrained weights here: the image encoder trains. Sonata stays at its random
+  # initialisation (its backward would be 2/3 of the CPU step; its random features still
+  # describe local geometry, and the fusion, trunk and point pyramid above it train).
+  c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
+                                           "align": {"batch_mode": "vmap"}})
+  scenes = dict(num_views=1, image_hw=[112, 154], lidar_beams=16, lidar_steps=512,
+                map_views=3, map_hw=[45, 60])
+  c.data.sources = {"synthetic": dict(kind="synthetic", scenes=scenes, split="train",
+                                      size=100_000)}
+  c.data.weights = {"synthetic": 1.0}
+  c.data.pipeline = dict(batch_size=2, image_hw=(112, 154), point_budget=1500, voxel=None,
+                         perturbation="wide_baseline", max_translation=1.0, max_yaw_deg=20.0,
+                         random_crop=False, num_workers=0, skip_bad=True)
+  c.data.grid_size = 0.1
+  c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
+                                         size=16)},
+                every=400, batches=8, batch_size=2)
+  c.optim = dict(lr=1e-3, warmup_steps=100, total_steps=1200, min_lr_ratio=0.05,
+                 weight_decay=0.05, clip_norm=1.0, frozen=[], groups=[])
+  c.train = dict(steps=1200, log_every=25, checkpoint_every=400, keep=2, keep_best=1,
+                 nan_limit=20, peak_flops_per_device=config_dict.placeholder(float))
+
+
+def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
+  c = _base()
+  variants = {"full": _full, "synthetic": _synthetic}
+  if arg not in variants:
+    raise ValueError(f"unknown variant {arg!r}; expected one of {sorted(variants)}")
+  variants[arg](c)
+  c.variant = arg
+  return c

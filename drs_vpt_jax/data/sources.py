@@ -1,0 +1,56 @@
+"""Sources by name, for configs: `make_source({"kind": ..., **arguments})`.
+
+  synthetic      SyntheticScenes(SyntheticConfig(**scenes), split, size)
+  kitti_odometry KittiOdometry(root, sequences, cameras)
+  kitti_object   KittiObject(root, split)
+  nuscenes       NuScenes(root, version, ...)
+  sevenscenes    SevenScenes(root, scene, split) queries, or with num_views: CovisibleSets of
+                 the split (training), covisibility cached next to the map cache
+  twelvescenes   TwelveScenes(root, room, split), num_views as sevenscenes
+  generic        GenericFolder(folders)
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Mapping
+
+from drs_vpt_jax.data import covisibility, generic, kitti, nuscenes, sevenscenes, synthetic
+from drs_vpt_jax.data import twelvescenes
+
+
+def _synthetic(scenes: Mapping | None = None, split: str = "train", size: int = 100_000):
+  config = synthetic.SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                        for k, v in (scenes or {}).items()})
+  return synthetic.SyntheticScenes(config, split, size)
+
+
+def _posed_depth(reader):
+  def make(num_views: int | None = None, seed: int = 0, **kwargs):
+    scene = reader(**kwargs)
+    if not num_views:
+      return scene
+    cache = os.path.join(scene.cache_dir, os.path.basename(scene.map_path)[:-4] + "-covis.npy")
+    return covisibility.CovisibleSets(scene, num_views, split=scene.split, seed=seed, cache=cache)
+  return make
+
+
+KINDS = {
+    "synthetic": _synthetic,
+    "kitti_odometry": kitti.KittiOdometry,
+    "kitti_object": kitti.KittiObject,
+    "nuscenes": nuscenes.NuScenes,
+    "sevenscenes": _posed_depth(sevenscenes.SevenScenes),
+    "twelvescenes": _posed_depth(twelvescenes.TwelveScenes),
+    "generic": generic.GenericFolder,
+}
+
+
+def make_source(spec: Mapping[str, Any]):
+  """A random-access source from {"kind": name, **constructor arguments}."""
+  spec = dict(spec.to_dict() if hasattr(spec, "to_dict") else spec)
+  kind = spec.pop("kind", None)
+  if kind not in KINDS:
+    raise ValueError(f"unknown source kind {kind!r}; expected one of {sorted(KINDS)}")
+  spec = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
+  return KINDS[kind](**spec)

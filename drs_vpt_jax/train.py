@@ -1,0 +1,274 @@
+r"""Train DRS-VPT.
+
+  python -m drs_vpt_jax.train --config configs/mix.py:synthetic --workdir out/train_synthetic \
+      [--config.train.steps=2000 --config.optim.lr=5e-4]
+
+One process per host (`parallel.initialize()` joins them on multi-host runs). Per step: a
+host-local batch from the Grain pipeline becomes a global batch sharded over ("data", "fsdp");
+params are sharded by the config's regex rules (FSDP); the jitted step computes the paper's
+loss through the unrolled alignment, clips, applies AdamW by parameter group, and skips the
+update when the loss or the gradient is not finite (stopping after `nan_limit` in a row).
+Every `log_every` steps: each loss term, grad norm, learning rate, steps/s, examples/s, FLOP/s
+(and MFU if the config gives the chip's peak) go to workdir/metrics.jsonl, TensorBoard event
+files and a progress line. Every `eval.every` steps and at the end: registration errors on the
+held-out sources, of the raw scan-pose head and after each pyramid level. Checkpoints (state +
+data iterator + config) every `checkpoint_every` steps; a restarted run resumes by itself.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from typing import Any
+
+from absl import app, flags
+import jax
+import jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec as P
+from ml_collections import config_flags
+import numpy as np
+import optax
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax import losses, parallel
+from drs_vpt_jax.checkpoint import Checkpointer
+from drs_vpt_jax.data import pipeline
+from drs_vpt_jax.data.sources import make_source
+from drs_vpt_jax.models import drs_vpt
+from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, worst_case_caps
+from drs_vpt_jax.models.vit import normalize
+from drs_vpt_jax.optim import OptimConfig, make_optimizer
+from drs_vpt_jax.utils.config import replace_nested
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic", "Training config.")
+_WORKDIR = flags.DEFINE_string("workdir", "out/train", "Checkpoints, metrics and logs.")
+log = logging.getLogger("drs_vpt_jax.train")
+
+
+def build_pipelines(cfg, model_config: drs_vpt.DRSVPTConfig):
+  """(train IterDataset, [(name, eval IterDataset)]) for this host's shard; every batch has
+  the same shapes (fixed Sonata caps from the point budget), so the step compiles once."""
+  pipe = replace_nested(pipeline.PipelineConfig(batch_size=1), cfg.data.pipeline)
+  builder = ScanBuilder(model_config.num_point_tokens, model_config.token_order,
+                        cfg.data.grid_size, caps=worst_case_caps(pipe.point_budget))
+  shard = dict(shard_index=jax.process_index(), shard_count=jax.process_count())
+  pipe = replace_nested(pipe, {"seed": cfg.seed})
+  sources = {name: make_source(spec) for name, spec in cfg.data.sources.items()}
+  train = pipeline.build_pipeline(sources, dict(cfg.data.weights), pipe, builder, **shard)
+  eval_pipe = replace_nested(pipe, {"batch_size": cfg.eval.batch_size, "random_crop": False,
+                                    "epochs": None, "num_workers": 0, "seed": cfg.seed + 1})
+  evals = [(name, pipeline.build_pipeline({name: make_source(spec)}, None, eval_pipe, builder,
+                                          **shard))
+           for name, spec in cfg.eval.sources.items() if cfg.eval.batches > 0]
+  return train, evals
+
+
+def init_params(cfg, model_config, rng) -> dict:
+  """Fresh params, overlaid with the converted checkpoints the config names (reported)."""
+  from drs_vpt_jax.convert import combine  # noqa: PLC0415
+  from drs_vpt_jax.convert.io import load_params  # noqa: PLC0415
+  params = drs_vpt.init_params(model_config, rng)["params"]
+  sources = {k: load_params(v)[0] for k, v in cfg.init.items() if v}
+  if sources:
+    params, provenance = combine.combine(jax.tree.map(np.asarray, params), **sources)
+    log.info("initialised from %s", combine.summarize(params, provenance))
+  return params
+
+
+def make_train_step(model, tx, schedule, loss_config):
+  def step(state, batch):
+    rng, dropout = jax.random.split(jax.random.wrap_key_data(state["rng"]))
+
+    def loss_fn(params):
+      out = model.apply({"params": params}, normalize(batch["images"]), batch["intrinsics"],
+                        batch["scan"], deterministic=False, rngs={"dropout": dropout})
+      return losses.total_loss(out, batch, loss_config)
+
+    (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+    grad_norm = optax.tree.norm(grads)
+    ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)  # the NaN guard: skip, keep the state
+    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+    new = {"step": state["step"] + 1,
+           "params": keep(optax.apply_updates(state["params"], updates), state["params"]),
+           "opt_state": keep(opt_state, state["opt_state"]), "rng": jax.random.key_data(rng)}
+    return new, terms | {"loss": loss, "grad_norm": grad_norm, "update_ok": ok,
+                         "lr": schedule(state["step"])}
+  return step
+
+
+def registration_errors(out, T_gt) -> dict[str, jax.Array]:
+  """Rotation (degrees, geodesic) and translation (m) errors of the raw head and each level."""
+  poses = {"head": out.T_init} | {f"level_{i}": T for i, T in enumerate(out.alignment.T_levels)}
+  errors = {}
+  for name, T in poses.items():
+    rot, trans = geo.pose_error(T, T_gt)
+    errors[f"{name}/rot_deg"], errors[f"{name}/trans_m"] = jnp.rad2deg(rot), trans
+  return errors
+
+
+def evaluate(eval_fn, params, evals, batches: int) -> dict[str, float]:
+  """Median errors per held-out source and pose (raw head, each level)."""
+  results = {}
+  for name, dataset in evals:
+    collected: dict[str, list] = {}
+    for _, batch in zip(range(batches), iter(dataset)):
+      for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch)).items():
+        collected.setdefault(k, []).append(np.asarray(v))
+    for k, v in collected.items():
+      results[f"eval/{name}/{k}_median"] = float(np.median(np.concatenate(v)))
+  return results
+
+
+class MetricWriter:
+  """metrics.jsonl (one JSON object per logged step) and TensorBoard event files."""
+
+  def __init__(self, workdir: str):
+    self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+    try:
+      from tensorboardX import SummaryWriter  # noqa: PLC0415
+      self.tb = SummaryWriter(os.path.join(workdir, "tb")) if jax.process_index() == 0 else None
+    except ImportError:
+      self.tb = None
+      log.warning("tensorboardX is not installed: metrics go to metrics.jsonl only")
+
+  def write(self, step: int, metrics: dict[str, float]) -> None:
+    if jax.process_index() != 0:
+      return
+    self.jsonl.write(json.dumps({"step": step} | metrics) + "\n")
+    self.jsonl.flush()
+    for k, v in metrics.items():
+      if self.tb is not None:
+        self.tb.add_scalar(k, v, step)
+
+  def close(self) -> None:
+    self.jsonl.close()
+    if self.tb is not None:
+      self.tb.close()
+
+
+def step_flops(model_config, state, batch, loss_config) -> float:
+  """FLOPs of forward + backward, from XLA's cost analysis of the loop-free program."""
+  model = drs_vpt.DRSVPT(drs_vpt.for_cost_analysis(model_config))
+
+  def loss_fn(params):
+    out = model.apply({"params": params}, normalize(batch["images"]), batch["intrinsics"],
+                      batch["scan"])
+    return losses.total_loss(out, batch, loss_config)[0]
+
+  cost = jax.jit(jax.grad(loss_fn)).lower(state["params"]).cost_analysis()
+  return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+
+def train(cfg, workdir: str) -> dict[str, float]:
+  """Run (or resume) the training of `cfg` in `workdir`; returns the final evaluation."""
+  os.makedirs(workdir, exist_ok=True)
+  model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
+  model = drs_vpt.DRSVPT(model_config)
+  mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)
+  loss_config = replace_nested(losses.LossConfig(), cfg.loss)
+  train_data, evals = build_pipelines(cfg, model_config)
+  data_iter = iter(train_data)
+
+  rng = jax.random.key(cfg.seed)
+  params = init_params(cfg, model_config, rng)
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
+           "rng": jax.random.key_data(jax.random.fold_in(rng, 1))}
+  replicated = NamedSharding(mesh, P())
+  shardings = {"step": replicated, "params": parallel.param_sharding(params, mesh, cfg.mesh.rules),
+               "opt_state": jax.tree.map(lambda _: replicated, state["opt_state"]),
+               "rng": replicated}
+  ckpt = Checkpointer(workdir, cfg.train.keep, cfg.train.keep_best,
+                      best_metric="eval_loss_proxy")
+  abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                          state, shardings)
+  restored = ckpt.restore_latest(abstract, data_iter)
+  if restored is not None:
+    start, state, _ = restored
+    log.info("resumed from step %d in %s", start, ckpt.directory)
+    print(f"resumed from step {start}", flush=True)
+  state = jax.device_put(state, shardings)
+
+  step_fn = jax.jit(make_train_step(model, tx, schedules["default"], loss_config),
+                    out_shardings=(shardings, None), donate_argnums=0)
+  eval_fn = jax.jit(lambda p, b: registration_errors(
+      model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]),
+      b["T_cam0_scan"]))
+  writer = MetricWriter(workdir)
+  untrained_path = os.path.join(workdir, "eval_untrained.json")
+  if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
+    with open(untrained_path, "w") as f:  # the baseline a trained model must beat
+      json.dump(evaluate(eval_fn, state["params"], evals, cfg.eval.batches), f, indent=1)
+  config_json = json.loads(cfg.to_json())
+  flops, bad_in_a_row, last_eval = None, 0, {}
+  timer, done_at_timer = time.perf_counter(), int(state["step"])
+  for step in range(int(state["step"]), cfg.train.steps):
+    batch = parallel.global_batch(next(data_iter), mesh)
+    if flops is None:
+      flops = step_flops(model_config, state, batch, loss_config)
+    state, metrics = step_fn(state, batch)
+    bad_in_a_row = 0 if bool(metrics["update_ok"]) else bad_in_a_row + 1
+    if bad_in_a_row >= cfg.train.nan_limit:
+      raise FloatingPointError(f"{bad_in_a_row} non-finite steps in a row at step {step + 1}")
+    done = step + 1
+    if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+      elapsed = time.perf_counter() - timer
+      rate = (done - done_at_timer) / max(elapsed, 1e-9)
+      scalars = {k: float(v) for k, v in metrics.items()}
+      scalars |= {"steps_per_s": rate, "examples_per_s": rate * cfg.data.pipeline.batch_size
+                  * jax.process_count(), "flops_per_s": rate * flops}
+      if cfg.train.peak_flops_per_device:
+        scalars["mfu"] = scalars["flops_per_s"] / (cfg.train.peak_flops_per_device
+                                                   * jax.device_count())
+      writer.write(done, scalars)
+      print(f"step {done:6d}  loss {scalars['loss']:.4f}  reproj {scalars['reproj']:.3f}  "
+            f"rot {scalars['rot']:.3f}  grad {scalars['grad_norm']:.2f}  "
+            f"lr {scalars['lr']:.2e}  {rate:.2f} steps/s", flush=True)
+      timer, done_at_timer = time.perf_counter(), done
+    if evals and (done % cfg.eval.every == 0 or done == cfg.train.steps):
+      last_eval = evaluate(eval_fn, state["params"], evals, cfg.eval.batches)
+      writer.write(done, last_eval)
+    if done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps:
+      proxy = {"eval_loss_proxy": float(np.mean([v for k, v in last_eval.items()
+                                                 if k.endswith("trans_m_median")] or [0.0]))}
+      ckpt.save(done, state, data_iter, config_json, metrics=proxy)
+  if evals and not last_eval:  # resumed at the last step: evaluate what was restored
+    last_eval = evaluate(eval_fn, state["params"], evals, cfg.eval.batches)
+  ckpt.close()
+  writer.close()
+  untrained = json.load(open(untrained_path)) if os.path.isfile(untrained_path) else {}
+  return {k.replace("eval/", "eval/untrained:", 1): v for k, v in untrained.items()} | last_eval
+
+
+def report(results: dict[str, float]) -> str:
+  """The held-out errors as a small table: one row per model (untrained / trained), source and
+  pose (the raw scan-pose head, then after each pyramid level)."""
+  rows = {}
+  for k, v in results.items():
+    _, source, pose_metric = k.split("/", 2)
+    model, source = source.split(":") if ":" in source else ("trained", source)
+    pose, metric = pose_metric.split("/")
+    rows.setdefault((model, source, pose), {})[metric] = v
+  lines = [f"{'held-out registration error (median)':40s} {'rot [deg]':>10s} {'trans [m]':>10s}"]
+  for (model, source, pose), m in sorted(rows.items(), key=lambda r: (r[0][0] != "untrained",
+                                                                       r[0][1], r[0][2])):
+    lines.append(f"  {model:>9s} {source:>10s} {pose:>10s}        "
+                 f"{m.get('rot_deg_median', float('nan')):10.2f} "
+                 f"{m.get('trans_m_median', float('nan')):10.3f}")
+  return "\n".join(lines)
+
+
+def main(argv):
+  del argv
+  parallel.initialize()
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+  results = train(_CONFIG.value, _WORKDIR.value)
+  if results and jax.process_index() == 0:
+    print(report(results), flush=True)
+
+
+if __name__ == "__main__":
+  app.run(main)
