@@ -50,7 +50,7 @@ def _full(c: ml_collections.ConfigDict) -> None:
       "nuscenes": dict(kind="nuscenes", root=f"{root}/nuscenes", version="v1.0-trainval"),
       "sevenscenes": dict(kind="sevenscenes", root=f"{root}/7scenes", scene="redkitchen",
                           split="train", num_views=4),
-      "synthetic": dict(kind="synthetic", scenes=dict(num_views=4, image_hw=[392, 518]),
+      "synthetic": dict(kind="synthetic", scenes=dict(num_views=4, image_hw=(392, 518)),
                         size=1_000_000),
   }
   c.data.weights = {"kitti": 3.0, "nuscenes": 3.0, "sevenscenes": 1.0, "synthetic": 1.0}
@@ -68,8 +68,8 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # describe local geometry, and the fusion, trunk and point pyramid above it train).
   c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
                                            "align": {"batch_mode": "vmap"}})
-  scenes = dict(num_views=1, image_hw=[112, 154], lidar_beams=16, lidar_steps=512,
-                map_views=3, map_hw=[45, 60])
+  scenes = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
+                map_views=3, map_hw=(45, 60))
   c.data.sources = {"synthetic": dict(kind="synthetic", scenes=scenes, split="train",
                                       size=100_000)}
   c.data.weights = {"synthetic": 1.0}
