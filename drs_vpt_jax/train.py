@@ -42,8 +42,6 @@ from drs_vpt_jax.models.vit import normalize
 from drs_vpt_jax.optim import OptimConfig, make_optimizer
 from drs_vpt_jax.utils.config import replace_nested
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic", "Training config.")
-_WORKDIR = flags.DEFINE_string("workdir", "out/train", "Checkpoints, metrics and logs.")
 log = logging.getLogger("drs_vpt_jax.train")
 
 
@@ -265,10 +263,12 @@ def main(argv):
   del argv
   parallel.initialize()
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-  results = train(_CONFIG.value, _WORKDIR.value)
+  results = train(flags.FLAGS.config, flags.FLAGS.workdir)
   if results and jax.process_index() == 0:
     print(report(results), flush=True)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # flags are defined here so that importing train defines none
+  config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic", "Training config.")
+  flags.DEFINE_string("workdir", "out/train", "Checkpoints, metrics and logs.")
   app.run(main)
