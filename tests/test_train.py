@@ -74,14 +74,29 @@ def test_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # bit-identical on CPU
   la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
   assert all(la[s] == lb[s] for s in range(last + 1, steps + 1))  # the same batches
-  # A corrupt newest checkpoint is skipped with a warning, and the one before is used.
-  for root, _, files in os.walk(tmp_path / "b" / "checkpoints" / str(steps) / "state"):
+
+
+def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
+  import grain
+  import jax.numpy as jnp
+  from drs_vpt_jax.checkpoint import Checkpointer
+  data = lambda: iter(grain.MapDataset.range(100).to_iter_dataset())
+  ckpt = Checkpointer(str(tmp_path), keep=3)
+  it = data()
+  for step in (1, 2):
+    next(it)
+    ckpt.save(step, {"w": jnp.full(3, float(step))}, it, {"step": step})
+  ckpt.close()
+  for root, _, files in os.walk(tmp_path / "checkpoints" / "2" / "state"):
     for f in files:
       open(os.path.join(root, f), "wb").write(b"garbage")
-  again = _train(tmp_path / "b", steps, every)
-  out_c, _ = again.communicate(timeout=900)
-  assert again.returncode == 0, out_c[-3000:]
-  assert "cannot be restored" in out_c and f"resumed from step {steps - every}" in out_c
+  fresh = data()
+  step, state, config = Checkpointer(str(tmp_path)).restore_latest(
+      {"w": jnp.zeros(3)}, fresh)
+  assert step == 1 and config == {"step": 1} and float(state["w"][0]) == 1.0
+  assert next(fresh) == 1  # the iterator continues after the one element consumed by step 1
+  assert "cannot be restored" in capsys.readouterr().out
+  assert any(d.startswith("2.corrupt-") for d in os.listdir(tmp_path / "checkpoints"))
 
 
 SHARDED = textwrap.dedent("""
