@@ -21,18 +21,10 @@ import json
 import time
 
 import numpy as np
+from timing import median_ms  # benchmarks/timing.py, next to this script
 from ptv3 import room  # benchmarks/ptv3.py, next to this script
 
 
-def _median_ms(fn, reps):
-  jax_block = fn()
-  del jax_block
-  times = []
-  for _ in range(reps):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return float(np.median(times) * 1e3)
 
 
 def main():
@@ -88,11 +80,11 @@ def main():
     start = time.perf_counter()
     jax.block_until_ready(forward(params))
     out["forward_compile_s"] = time.perf_counter() - start
-    out["forward_ms"] = _median_ms(lambda: jax.block_until_ready(forward(params)), args.reps)
+    out["forward_ms"] = median_ms(lambda: jax.block_until_ready(forward(params)), args.reps)
     start = time.perf_counter()
     jax.block_until_ready(step(params, opt))
     out["train_step_compile_s"] = time.perf_counter() - start
-    out["train_step_ms"] = _median_ms(lambda: jax.block_until_ready(step(params, opt)), args.reps)
+    out["train_step_ms"] = median_ms(lambda: jax.block_until_ready(step(params, opt)), args.reps)
     return out
 
   result = {"benchmark": "device_model", "date": time.strftime("%Y-%m-%d"),

@@ -22,6 +22,7 @@ import platform
 import time
 
 import numpy as np
+from timing import median_ms  # benchmarks/timing.py, next to this script
 from ptv3 import room  # benchmarks/ptv3.py, next to this script
 
 MAPANYTHING_PARTS = ("encoder", "dense_head", "dense_regressor", "pose_head", "scale_head",
@@ -30,14 +31,6 @@ MAPANYTHING_PARTS = ("encoder", "dense_head", "dense_regressor", "pose_head", "s
 V1_TOTAL = 563_335_382  # reference note mapanything.md 5.1
 
 
-def _median_ms(fn, reps: int) -> float:
-  fn()
-  times = []
-  for _ in range(reps):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return float(np.median(times) * 1e3)
 
 
 def _counts(config) -> dict:
@@ -129,7 +122,7 @@ def _tiny_speed(reps: int) -> dict:
     start = time.perf_counter()
     jax.block_until_ready(fn(params))
     out[f"{name}_compile_s"] = time.perf_counter() - start
-    out[f"{name}_ms"] = _median_ms(lambda: jax.block_until_ready(fn(params)), reps)
+    out[f"{name}_ms"] = median_ms(lambda: jax.block_until_ready(fn(params)), reps)
   return out | {"inputs": "2 views 168x224, 2,000 raw points, batch 1",
                 "voxels": int(scan["size_0"][0]),
                 "params": int(sum(x.size for x in jax.tree.leaves(params)))}

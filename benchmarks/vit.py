@@ -17,16 +17,9 @@ import platform
 import time
 
 import numpy as np
+from timing import median_ms  # benchmarks/timing.py, next to this script
 
 
-def _median_ms(fn, reps: int) -> float:
-  fn()
-  times = []
-  for _ in range(reps):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return float(np.median(times) * 1e3)
 
 
 def main():
@@ -57,9 +50,9 @@ def main():
   start = time.perf_counter()
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - start
-  jax_ms = _median_ms(lambda: compiled(params, images).block_until_ready(), args.reps)
+  jax_ms = median_ms(lambda: compiled(params, images).block_until_ready(), args.reps)
   with torch.no_grad():
-    torch_ms = _median_ms(lambda: hf(pixel_values=x), args.reps)
+    torch_ms = median_ms(lambda: hf(pixel_values=x), args.reps)
     ref = hf(pixel_values=x).last_hidden_state[:, 1:].numpy()
   got = np.asarray(compiled(params, images)).reshape(ref.shape)
 
