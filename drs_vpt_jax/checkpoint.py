@@ -55,6 +55,26 @@ class Checkpointer:
     out = self.manager.restore(step, args=args)
     return out.state, out.config
 
+  def read_config(self, step: int | None = None) -> tuple[int, dict]:
+    """(step, config) of `step`, default the newest; FileNotFoundError if there is none."""
+    steps = self.steps()
+    if not steps or (step is not None and step not in steps):
+      raise FileNotFoundError(f"checkpoint: no step {'' if step is None else step} in "
+                              f"{self.directory} (steps: {steps})")
+    step = steps[-1] if step is None else step
+    out = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    return step, out.config
+
+  def restore_params(self, step: int, abstract_params: Any) -> Any:
+    """Only the params of `step` (no optimizer state, no data state), e.g. for inference."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    item = {"params": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                                  sharding=device),
+                                   abstract_params)}
+    args = ocp.args.PyTreeRestore(item, ocp.checkpoint_utils.construct_restore_args(item),
+                                  partial_restore=True)
+    return self.manager.restore(step, args=ocp.args.Composite(state=args)).state["params"]
+
   def restore_latest(self, abstract_state: Any, data_iterator: Any
                      ) -> tuple[int, Any, dict] | None:
     """The newest readable step as (step, state, config), or None if there is none."""

@@ -89,3 +89,37 @@ def save_png(path: str, image: np.ndarray) -> str:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   Image.fromarray(np.asarray(image, np.uint8)).save(path)
   return path
+
+
+def similarity_map(image_features: np.ndarray, query: np.ndarray) -> np.ndarray:
+  """Cosine similarity [h, w] in [-1, 1] of a point feature query [D] with every pixel of
+  image_features [h, w, D] (the paper's Fig. 3 heatmaps)."""
+  f = np.asarray(image_features, np.float64)
+  q = np.asarray(query, np.float64)
+  f = f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-12)
+  return f @ (q / max(float(np.linalg.norm(q)), 1e-12))
+
+
+def heatmap_rgb(values: np.ndarray, size_hw: tuple[int, int] | None = None,
+                value_range: tuple[float, float] | None = None) -> np.ndarray:
+  """uint8 RGB of a [h, w] map through `colormap` (robust range unless given), resized to
+  size_hw (nearest, so map cells stay visible)."""
+  if value_range is None:
+    x = normalize_robust(values)
+  else:
+    lo, hi = value_range
+    x = np.clip((np.asarray(values, np.float64) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+  rgb = colormap(x)
+  if size_hw is not None and tuple(rgb.shape[:2]) != tuple(size_hw):
+    rgb = np.asarray(Image.fromarray(rgb).resize((size_hw[1], size_hw[0]), Image.NEAREST))
+  return rgb
+
+
+def mark(image: np.ndarray, uv: tuple[float, float], radius: int = 5,
+         colour: tuple[int, int, int] = (255, 255, 255)) -> np.ndarray:
+  """A copy of image with a ring at uv (e.g. a query point's true location)."""
+  img = Image.fromarray(np.asarray(image, np.uint8).copy())
+  u, v = uv
+  ImageDraw.Draw(img).ellipse([u - radius, v - radius, u + radius, v + radius], outline=colour,
+                              width=2)
+  return np.asarray(img)

@@ -51,9 +51,9 @@ def _odometry_fixture(root):
                   os.path.join(base, f"image_{cam}", f + ".png"))
     shutil.copy(os.path.join(REAL, "training", "velodyne", f + ".bin"),
                 os.path.join(base, "velodyne", f + ".bin"))
-  c = kitti.KittiObject(REAL).calibration("000000")
-  tr = (kitti._homogeneous(c["R0_rect"]) @ kitti._homogeneous(c["Tr_velo_to_cam"]))[:3]
   raw = kitti.read_key_values(os.path.join(REAL, "training", "calib", "000000.txt"), "test")
+  tr = (kitti._homogeneous(raw["R0_rect"].reshape(3, 3))
+        @ kitti._homogeneous(raw["Tr_velo_to_cam"].reshape(3, 4)))[:3]
   with open(os.path.join(base, "calib.txt"), "w") as fh:
     for k in ("P0", "P1", "P2", "P3"):
       fh.write(f"{k}: " + " ".join(f"{v:.12e}" for v in raw[k]) + "\n")
@@ -101,3 +101,16 @@ def test_bad_files_name_the_path(tmp_path):
     odo[1]
   with pytest.raises(BadSample, match="calib.txt"):
     kitti.KittiOdometry(str(tmp_path), sequences=("07",))
+
+
+def test_calibration_of_both_layouts_agrees(tmp_path):
+  _odometry_fixture(str(tmp_path))
+  for cam in (2, 3):
+    K_obj, T_obj = kitti.read_calibration(os.path.join(REAL, "training", "calib", "000000.txt"),
+                                          cam)
+    K_odo, T_odo = kitti.read_calibration(
+        os.path.join(tmp_path, "sequences", "00", "calib.txt"), cam)
+    np.testing.assert_allclose(K_odo, K_obj, atol=1e-9)
+    np.testing.assert_allclose(T_odo, T_obj, atol=1e-9)  # the file holds 13 digits
+  with pytest.raises(kitti.BadSample, match="P5"):
+    kitti.read_calibration(os.path.join(REAL, "training", "calib", "000000.txt"), 5)

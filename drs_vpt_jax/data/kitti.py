@@ -50,13 +50,26 @@ def _calib(path: str, keys: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]
   return out
 
 
-def _pair(image_path: str, scan_path: str, P: np.ndarray, T_cam0rect_scan: np.ndarray,
+def read_calibration(path: str, camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
+  """(K [3, 3], T_cam_scan [4, 4]) of camera `camera` from a calib file of either layout
+  (object: P0..P3, R0_rect, Tr_velo_to_cam; odometry: P0..P3, Tr)."""
+  values = read_key_values(path, DATASET)
+  if "Tr_velo_to_cam" in values:
+    c = _calib(path, {f"P{camera}": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)})
+    T_cam0rect_scan = _homogeneous(c["R0_rect"]) @ _homogeneous(c["Tr_velo_to_cam"])
+  else:
+    c = _calib(path, {f"P{camera}": (3, 4), "Tr": (3, 4)})
+    T_cam0rect_scan = _homogeneous(c["Tr"])
+  K, T_camc_cam0 = rectified_camera(c[f"P{camera}"])
+  return K, T_camc_cam0 @ T_cam0rect_scan
+
+
+def _pair(image_path: str, scan_path: str, K: np.ndarray, T_cam_scan: np.ndarray,
           scene: str, frame: str) -> Sample:
-  K, T_camc_cam0 = rectified_camera(P)
   points, intensity = read_bin_scan(scan_path, DATASET)
   return make_sample(images=read_image(image_path, DATASET)[None], intrinsics=K[None],
                      T_cam0_cami=np.eye(4)[None], points=points,
-                     T_cam0_scan=T_camc_cam0 @ T_cam0rect_scan, is_metric=True,
+                     T_cam0_scan=T_cam_scan, is_metric=True,
                      dataset=DATASET, scene=scene, frames=(frame,), scan_id=f"{scene}/{frame[-6:]}",
                      intensity=intensity)
 
@@ -86,9 +99,10 @@ class KittiOdometry:
     seq, frame, cam = self.index[i]
     base = os.path.join(self.root, "sequences", seq)
     calib = self.calib[seq]
+    K, T_camc_cam0 = rectified_camera(calib[f"P{cam}"])
     return _pair(os.path.join(base, f"image_{cam}", frame + ".png"),
-                 os.path.join(base, "velodyne", frame + ".bin"), calib[f"P{cam}"],
-                 _homogeneous(calib["Tr"]), seq, f"image_{cam}/{frame}")
+                 os.path.join(base, "velodyne", frame + ".bin"), K,
+                 T_camc_cam0 @ _homogeneous(calib["Tr"]), seq, f"image_{cam}/{frame}")
 
   def poses(self, seq: str) -> np.ndarray:
     """[F, 4, 4] cam0-to-world poses of a sequence (poses/NN.txt)."""
@@ -112,14 +126,9 @@ class KittiObject:
   def __len__(self) -> int:
     return len(self.frames)
 
-  def calibration(self, frame: str) -> dict[str, np.ndarray]:
-    return _calib(os.path.join(self.base, "calib", frame + ".txt"),
-                  {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)})
-
   def __getitem__(self, i: int) -> Sample:
     frame = self.frames[i]
-    c = self.calibration(frame)
-    T_cam0rect_scan = _homogeneous(c["R0_rect"]) @ _homogeneous(c["Tr_velo_to_cam"])
+    K, T_cam_scan = read_calibration(os.path.join(self.base, "calib", frame + ".txt"), 2)
     return _pair(os.path.join(self.base, "image_2", frame + ".png"),
-                 os.path.join(self.base, "velodyne", frame + ".bin"), c["P2"], T_cam0rect_scan,
+                 os.path.join(self.base, "velodyne", frame + ".bin"), K, T_cam_scan,
                  "object", f"image_2/{frame}")
