@@ -42,6 +42,7 @@ class Registration(NamedTuple):
   T_init: np.ndarray  # [4, 4] the raw scan-pose head, R(Q^P), s t~^P
   T_levels: np.ndarray  # [L, 4, 4] after each pyramid level, coarse to fine
   failed: bool  # a Gauss-Newton step failed at some level (the pose kept its last value)
+  failed_levels: np.ndarray  # [L] bool, per level
   scale: float  # s, metres per model unit
   T_cam0_cami: np.ndarray  # [V, 4, 4] camera poses (metric)
   world_points: np.ndarray  # [V, H, W, 3] metric point maps in camera 0
@@ -239,7 +240,8 @@ def _registration(out: drs_vpt.DRSVPTOutput, b: int, prepared: Prepared) -> Regi
   return Registration(
       T_cam0_scan=np.asarray(out.T_cam0_scan[b]), T_init=np.asarray(out.T_init[b]),
       T_levels=np.asarray(out.alignment.T_levels[:, b]),
-      failed=bool(out.alignment.failed[b]), scale=s, T_cam0_cami=T_cami,
+      failed=bool(out.alignment.failed[b]),
+      failed_levels=np.asarray(out.alignment.failed_levels[:, b]), scale=s, T_cam0_cami=T_cami,
       world_points=s * np.asarray(views.world_points[b]),
       confidence=np.asarray(views.confidence[b]), images=prepared.images,
       intrinsics=prepared.intrinsics, voxels=np.asarray(prepared.scan["coord_0"][0])[valid],

@@ -5,7 +5,43 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir",
                   os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _tiny_checkpoint(workdir: str) -> str:
+  """A training workdir as train.py writes it (state, data iterator, config) holding the
+  untrained tiny model of configs/mix.py:synthetic at 56 x 70."""
+  import json
+  import sys
+
+  import grain
+  import jax.numpy as jnp
+
+  from drs_vpt_jax.checkpoint import Checkpointer
+  from drs_vpt_jax.models import drs_vpt
+  from drs_vpt_jax.optim import OptimConfig, make_optimizer
+  from drs_vpt_jax.utils.config import replace_nested
+  sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs"))
+  import mix
+  cfg = mix.get_config("synthetic")
+  cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
+  cfg.data.pipeline.image_hw = (56, 70)
+  model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
+  params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
+  tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  state = {"step": jnp.ones((), jnp.int32), "params": params, "opt_state": tx.init(params),
+           "rng": jax.random.key_data(jax.random.key(1))}
+  ckpt = Checkpointer(workdir, async_save=False)
+  ckpt.save(1, state, iter(grain.MapDataset.range(4).to_iter_dataset()),
+            json.loads(cfg.to_json()))
+  ckpt.close()
+  return workdir
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> str:
+  return _tiny_checkpoint(str(tmp_path_factory.mktemp("tiny_checkpoint")))

@@ -1,0 +1,53 @@
+r"""7-Scenes relocalization against a depth map (paper Table 2; eval_protocols.md 2.3).
+
+  --config configs/eval/sevenscenes.py                 all seven scenes
+  --config configs/eval/sevenscenes.py:chess,stairs    a subset
+
+The queries are every frame of the official TestSplit.txt sequences, one image each (640x480,
+scaled and cropped to the 392x518 aspect bucket). The scan is the scene's map: the depth of every
+10th TrainSplit.txt frame, fused into 2 cm voxel centroids in the world frame (data/sevenscenes.py,
+depth_maps.MapConfig; cached under cache_dir). The map gets a random 50,000-point budget per
+query, seeded by the query index. It is not perturbed: the model gets no initial pose, and the
+world frame is the map's.
+The ground truth is the dataset's KinectFusion ("dSLAM") poses with the depth intrinsics (focal
+585), not ACE's RGB-registered variant and not the SfM pseudo-GT.
+Computed, per scene: the median camera-centre distance |c_est - c_gt| (center_m, in cm in the
+table) and the median geodesic rotation error, as DSAC*/ACE. Also the recall at 5 cm/5 deg (and
+ACE's 10 cm/5 deg and 2 cm/2 deg), with failures counted as misses. The table has one column per
+scene plus the mean over scenes (the papers' "average" recall) and all frames pooled. Both recalls
+are given because the paper does not say which one it reports.
+Differences: DSAC* takes the upper median (sorted[n // 2]); np.median averages the two middle
+values for an even n.
+"""
+
+import ml_collections
+from ml_collections import config_dict
+
+SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
+
+
+def get_config(arg: str = "") -> ml_collections.ConfigDict:
+  scenes = tuple(s for s in arg.split(",") if s) or SCENES
+  unknown = sorted(set(scenes) - set(SCENES))
+  if unknown:
+    raise ValueError(f"unknown 7-Scenes scenes {unknown}; expected some of {SCENES}")
+  c = ml_collections.ConfigDict()
+  c.name = "sevenscenes"
+  c.root = "/data/7scenes"  # holds chess/, fire/, ...; --config.root=
+  c.cache_dir = config_dict.placeholder(str)  # fused maps; None: the readers' default
+  c.checkpoint = config_dict.placeholder(str)
+  c.model = dict(preset="full", overrides={})
+  c.grid_size = config_dict.placeholder(float)
+  c.batch_size = 1
+  c.max_samples = config_dict.placeholder(int)  # per scene; None = all queries
+  c.table = "relocalization"
+  c.protocol = dict(
+      name=c.name, perturbation="none", max_translation=0.0, max_yaw_deg=0.0,
+      point_budget=50_000, voxel=config_dict.placeholder(float), repeat_points=False,
+      image="model", crop_top=0, image_scale=1.0, image_hw=config_dict.placeholder(tuple),
+      model_long_side=518, patch=14,
+      translation="center_m", thresholds=((0.05, 5.0), (0.10, 5.0), (0.02, 2.0)))
+  c.sources = {s: dict(kind="sevenscenes", root=c.get_ref("root"), scene=s, split="test",
+                       cache_dir=c.get_ref("cache_dir")) for s in scenes}
+  c.groups = {}
+  return c

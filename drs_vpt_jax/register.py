@@ -1,0 +1,248 @@
+r"""Register camera images to a scan from the command line; write the pose and pictures.
+
+  python -m drs_vpt_jax.register --scan 000000.bin --image 000000.png --calib 000000.txt \
+      --checkpoint out/train_synthetic --out out/register
+  python -m drs_vpt_jax.register --scan cloud.ply --image a.png --image b.png \
+      --intrinsics 585,585,320,240 --params weights/drs_vpt --preset full --out out/register
+  python -m drs_vpt_jax.register --mode classical --scan 000000.bin --image 000000.png \
+      --calib 000000.txt --out out/classical      # refine the calibration, no weights
+
+Scans: .bin (KITTI float32 x y z i), .npy ([N, >=3]), .ply, .pcd. --calib: a KITTI calib file
+(object or odometry layout) gives K of --camera and, as a reference or as the classical mode's
+initial guess, T_cam_scan; --init-pose FILE (a 4x4 text matrix) overrides the latter.
+
+Writes DIR/pose.json (T_cam0_scan, the raw head's T_init, per-level poses; with a reference
+pose, its rotation and translation errors) and pictures: overlay.png (the scan on image 0
+coloured by depth, before and after refinement), similarity.png (a query point's feature
+similarity at each pyramid level, its reference location ringed), features.png (PCA of the
+image features and of the projected point features per level) and confidence.png. Bad input
+(an empty or NaN scan, a bad image size or intrinsics, a missing checkpoint) exits non-zero
+with a message; a non-finite pose is never written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from drs_vpt_jax import viz
+from drs_vpt_jax.data.io import read_image, read_scan
+from drs_vpt_jax.data.sample import BadSample
+
+
+class Result(NamedTuple):
+  """What the pictures need, from either mode (levels coarse to fine)."""
+  image: np.ndarray  # uint8 [H, W, 3] the aligned image (view 0) at the solver's resolution
+  K: np.ndarray  # [3, 3]
+  voxels: np.ndarray  # [K, 3] scan-frame points the alignment projects
+  T_init: np.ndarray  # [4, 4]
+  T_final: np.ndarray  # [4, 4]
+  T_levels: np.ndarray  # [L, 4, 4]
+  failed: bool
+  image_features: list  # [h, w, D] per level
+  point_features: list  # [K, D] per level
+  confidences: dict  # name -> [h, w] map
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+  try:
+    fx, fy, cx, cy = (float(v) for v in text.split(","))
+  except ValueError:
+    raise ValueError(f"--intrinsics: expected fx,fy,cx,cy, got {text!r}") from None
+  return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def read_pose(path: str) -> np.ndarray:
+  """A 4x4 (or 3x4) matrix from a text file, or ValueError."""
+  T = np.eye(4)
+  try:
+    m = np.loadtxt(path, dtype=np.float64).reshape(-1, 4)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"--init-pose: cannot read a 4x4 matrix from {path}: {e}") from None
+  if m.shape[0] not in (3, 4) or not np.all(np.isfinite(m)):
+    raise ValueError(f"--init-pose: {path} does not hold a finite 3x4 or 4x4 matrix")
+  T[:m.shape[0]] = m
+  return T
+
+
+def load_inputs(args) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+  """(images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference T_cam_scan or None)."""
+  from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
+  scan, _ = read_scan(args.scan, "--scan")
+  if len(scan) == 0:
+    raise ValueError(f"--scan: {args.scan} holds no points")
+  images = [read_image(p, "--image") for p in args.image]
+  if len({im.shape for im in images}) > 1:
+    raise ValueError(f"--image: all views must share one size, got {[im.shape for im in images]}")
+  T_ref = None
+  if args.calib:
+    K, T_ref = read_calibration(args.calib, args.camera)
+  elif args.intrinsics:
+    K = parse_intrinsics(args.intrinsics)
+  else:
+    raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
+  if args.init_pose:
+    T_ref = read_pose(args.init_pose)
+  return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref
+
+
+def run_learned(args, images, intrinsics, scan) -> Result:
+  from drs_vpt_jax.registrar import Registrar  # noqa: PLC0415
+  if args.checkpoint:
+    registrar = Registrar.from_checkpoint(args.checkpoint)
+  elif args.params:
+    registrar = Registrar.from_params(args.params, args.preset)
+  else:
+    raise ValueError("--mode learned needs --checkpoint DIR or --params DIR")
+  r = registrar.register(images, intrinsics, scan)
+  confidences = {"point-map confidence W^X": np.log(r.confidence[0])} | {
+      f"W_I level {i}": w for i, w in enumerate(r.image_weights)}
+  return Result(r.images[0], r.intrinsics[0], r.voxels, r.T_init, r.T_cam0_scan, r.T_levels,
+                r.failed, r.image_features, r.point_features, confidences)
+
+
+def run_classical(args, images, intrinsics, scan, T_init) -> Result:
+  from drs_vpt_jax.align import classical  # noqa: PLC0415
+  if T_init is None:
+    raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
+                     "--init-pose")
+  r = classical.register_classical(images[0], intrinsics[0], scan, T_init)
+  confidences = {f"edge map level {i}": np.linalg.norm(f, axis=-1)
+                 for i, f in enumerate(r.image_features)}
+  return Result(images[0], intrinsics[0], r.points, T_init, r.T_cam_scan, r.T_levels, r.failed,
+                r.image_features, r.point_features, confidences)
+
+
+def pose_record(result: Result, T_ref: np.ndarray | None) -> dict:
+  """JSON-able poses (and errors against T_ref); ValueError on a non-finite pose."""
+  from drs_vpt_jax.evaluation.metrics import pose_errors  # noqa: PLC0415
+  for name in ("T_init", "T_final", "T_levels"):
+    if not np.all(np.isfinite(getattr(result, name))):
+      raise ValueError(f"the {name} pose is not finite; nothing written")
+  record = {"T_cam0_scan": result.T_final.tolist(), "T_init": result.T_init.tolist(),
+            "T_levels": result.T_levels.tolist(), "failed": bool(result.failed),
+            "K_solver": result.K.tolist(), "image_hw_solver": list(result.image.shape[:2])}
+  if T_ref is not None:
+    poses = np.stack([result.T_init, *result.T_levels])
+    errors = pose_errors(poses, np.broadcast_to(T_ref, poses.shape))
+    names = ["init"] + [f"level_{i}" for i in range(len(result.T_levels))]
+    record["reference"] = T_ref.tolist()
+    record["errors"] = {n: {"rot_deg": float(errors["rot_deg"][k]),
+                            "trans_m": float(errors["trans_m"][k])} for k, n in enumerate(names)}
+  return record
+
+
+def _project(T: np.ndarray, K: np.ndarray, points: np.ndarray, hw: tuple[int, int]):
+  p = points @ T[:3, :3].T + T[:3, 3]
+  z = p[:, 2]
+  uv = (p @ K.T)[:, :2] / np.maximum(z, 1e-6)[:, None]
+  valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= hw[1] - 1) & (uv[:, 1] >= 0) & (
+      uv[:, 1] <= hw[0] - 1)
+  return uv, z, valid
+
+
+def _upscaled(result: Result, min_width: int) -> Result:
+  """The image enlarged by an integer factor to at least min_width pixels, K following."""
+  f = max(1, -(-min_width // result.image.shape[1]))
+  K = result.K.astype(np.float64).copy()
+  K[:2, :2] *= f
+  K[:2, 2] = (K[:2, 2] + 0.5) * f - 0.5
+  return result._replace(image=np.repeat(np.repeat(result.image, f, 0), f, 1), K=K)
+
+
+def write_pictures(out_dir: str, result: Result, T_ref: np.ndarray | None,
+                   min_width: int = 640) -> list[str]:
+  """overlay.png, similarity.png, features.png, confidence.png in out_dir."""
+  result = _upscaled(result, min_width)
+  hw = result.image.shape[:2]
+  overlays = []
+  depth_range = None
+  for name, T in (("before refinement", result.T_init), ("after refinement", result.T_final)):
+    uv, z, valid = _project(T, result.K, result.voxels, hw)
+    if depth_range is None:
+      depth_range = (float(np.percentile(z[valid], 2)), float(np.percentile(z[valid], 98))
+                     ) if valid.any() else (0.0, 1.0)
+    overlays.append(viz.overlay_points(result.image, uv, z, valid, radius=2,
+                                       value_range=depth_range, depth=z))
+  paths = [viz.save_png(os.path.join(out_dir, "overlay.png"),
+                        viz.panel(overlays, ["scan by depth, before refinement",
+                                             "after refinement"]))]
+
+  # The query: a scan point seen near the image centre under the reference (else final) pose.
+  uv, z, valid = _project(result.T_final if T_ref is None else T_ref, result.K, result.voxels, hw)
+  centre = np.array([hw[1] / 2, hw[0] / 2])
+  score = np.where(valid, np.linalg.norm(uv - centre, axis=-1), np.inf)
+  q = int(np.argmin(score))
+  tiles, titles = [], []
+  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
+    heat = viz.heatmap_rgb(viz.similarity_map(fmap, fpts[q]), hw, value_range=(-1.0, 1.0))
+    tiles.append(viz.mark(heat, tuple(uv[q])) if valid[q] else heat)
+    titles.append(f"level {i} ({fmap.shape[0]}x{fmap.shape[1]})")
+  paths.append(viz.save_png(os.path.join(out_dir, "similarity.png"), viz.panel(tiles, titles)))
+
+  tiles, titles = [], []
+  uv, z, valid = _project(result.T_final, result.K, result.voxels, hw)
+  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
+    tiles.append(_resize(viz.feature_pca_rgb(fmap), hw))
+    colours = viz.feature_pca_rgb(fpts)
+    canvas = np.full(hw + (3,), 255, np.uint8)
+    for (u, v), c in zip(uv[valid].astype(int), colours[valid]):
+      canvas[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2] = c
+    tiles.append(canvas)
+    titles += [f"image features, level {i}", f"point features, level {i}"]
+  paths.append(viz.save_png(os.path.join(out_dir, "features.png"), viz.panel(tiles, titles)))
+
+  tiles = [viz.heatmap_rgb(m, hw) for m in result.confidences.values()]
+  paths.append(viz.save_png(os.path.join(out_dir, "confidence.png"),
+                            viz.panel(tiles, list(result.confidences))))
+  return paths
+
+
+def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+  from PIL import Image  # noqa: PLC0415
+  return np.asarray(Image.fromarray(rgb).resize((hw[1], hw[0]), Image.NEAREST))
+
+
+def parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="python -m drs_vpt_jax.register",
+                              description=__doc__.split("\n")[0])
+  p.add_argument("--scan", required=True, help=".bin, .npy, .ply or .pcd")
+  p.add_argument("--image", required=True, action="append", help="repeat for more views")
+  p.add_argument("--intrinsics", help="fx,fy,cx,cy of the images (pixels)")
+  p.add_argument("--calib", help="KITTI calib file (object or odometry layout)")
+  p.add_argument("--camera", type=int, default=2, help="camera of --calib (P2, P3, ...)")
+  p.add_argument("--init-pose", help="4x4 T_cam_scan text file: reference / initial guess")
+  p.add_argument("--mode", choices=("learned", "classical"), default="learned")
+  p.add_argument("--checkpoint", help="training workdir (learned mode)")
+  p.add_argument("--params", help="converted weights folder (learned mode)")
+  p.add_argument("--preset", default="full", help="model preset of --params")
+  p.add_argument("--out", required=True)
+  return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  args = parser().parse_args(argv)
+  try:
+    images, intrinsics, scan, T_ref = load_inputs(args)
+    result = (run_classical(args, images, intrinsics, scan, T_ref) if args.mode == "classical"
+              else run_learned(args, images, intrinsics, scan))
+    record = pose_record(result, T_ref)
+  except (ValueError, BadSample, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  os.makedirs(args.out, exist_ok=True)
+  with open(os.path.join(args.out, "pose.json"), "w") as f:
+    json.dump(record, f, indent=1)
+  paths = write_pictures(args.out, result, T_ref)
+  print(json.dumps({"pose": os.path.join(args.out, "pose.json"), "pictures": paths,
+                    "errors": record.get("errors")}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

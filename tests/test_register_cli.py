@@ -1,0 +1,88 @@
+"""The register CLI end to end on the real KITTI frames, and its handling of bad input."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from drs_vpt_jax import register
+
+REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object",
+                    "training")
+FRAME = {"scan": os.path.join(REAL, "velodyne", "000001.bin"),
+         "image": os.path.join(REAL, "image_2", "000001.png"),
+         "calib": os.path.join(REAL, "calib", "000001.txt")}
+PICTURES = ("overlay.png", "similarity.png", "features.png", "confidence.png")
+
+
+def _args(out, **kw):
+  kw = FRAME | kw
+  argv = ["--out", str(out)]
+  for k, v in kw.items():
+    if v is not None:
+      argv.append(f"--{k.replace('_', '-')}={v}")
+  return argv
+
+
+def _check_outputs(out):
+  record = json.load(open(os.path.join(out, "pose.json")))
+  T = np.asarray(record["T_cam0_scan"])
+  assert T.shape == (4, 4) and np.all(np.isfinite(T))
+  np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4)
+  assert set(record["errors"]) >= {"init", "level_0", "level_2"}
+  for name in PICTURES:
+    picture = np.asarray(Image.open(os.path.join(out, name)))
+    assert picture.ndim == 3 and picture.shape[1] >= 640
+    assert picture.std() > 5.0, f"{name} is blank"
+  return record
+
+
+def test_learned_mode_on_kitti(tmp_path, tiny_checkpoint, capsys):
+  assert register.main(_args(tmp_path / "out", checkpoint=tiny_checkpoint)) == 0
+  record = _check_outputs(tmp_path / "out")
+  printed = json.loads(capsys.readouterr().out)
+  assert printed["pose"].endswith("pose.json") and len(printed["pictures"]) == 4
+  assert record["image_hw_solver"][1] == 70  # the checkpoint's long side
+
+
+def _write_scan(path, points):
+  np.save(path, np.asarray(points, np.float32))
+  return str(path)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("empty", "holds no points"),
+    ("nan", "NaN or infinite"),
+    ("intrinsics", "focal lengths"),
+    ("no_weights", "needs --checkpoint"),
+    ("missing_checkpoint", "no checkpoints"),
+    ("missing_image", "missing file"),
+])
+def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, capsys, case,
+                                                    message):
+  kw = {"checkpoint": tiny_checkpoint}
+  if case == "empty":
+    kw["scan"] = _write_scan(tmp_path / "empty.npy", np.zeros((0, 3)))
+  elif case == "nan":
+    kw["scan"] = _write_scan(tmp_path / "nan.npy", np.full((100, 3), np.nan))
+  elif case == "intrinsics":
+    kw |= {"calib": None, "intrinsics": "-700,700,600,180"}
+  elif case == "no_weights":
+    kw["checkpoint"] = None
+  elif case == "missing_checkpoint":
+    kw["checkpoint"] = str(tmp_path / "nowhere")
+  elif case == "missing_image":
+    kw["image"] = str(tmp_path / "nowhere.png")
+  assert register.main(_args(tmp_path / "out", **kw)) == 2
+  assert message in capsys.readouterr().err
+  assert not os.path.exists(tmp_path / "out" / "pose.json")
+
+
+def test_non_finite_pose_is_never_written():
+  result = register.Result(np.zeros((28, 70, 3), np.uint8), np.eye(3), np.zeros((4, 3)),
+                           np.eye(4), np.full((4, 4), np.nan), np.tile(np.eye(4), (3, 1, 1)),
+                           False, [], [], {})
+  with pytest.raises(ValueError, match="not finite"):
+    register.pose_record(result, None)
