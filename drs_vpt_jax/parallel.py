@@ -11,6 +11,9 @@
   - `param_sharding(params, mesh, rules)`: FSDP-style: the first (regex, axis) rule that matches
     a param's path shards its largest dimension divisible by the axis size over that mesh
     axis; everything else is replicated.
+  - `barrier(name)`: wait for every process on the coordination service. Gloo sets up its
+    context at the first collective and gives up after 30 s, so processes that reach it far
+    apart (one still compiling or rendering its first batch) must meet here first.
   - `batch_sharding(mesh)`: the leading batch axis over ("data", "fsdp").
   - `global_batch(local, mesh)`: per-host batches -> global arrays
     (jax.make_array_from_process_local_data).
@@ -54,6 +57,14 @@ def initialize(timeout_s: int = 300) -> None:
   jax.distributed.initialize(initialization_timeout=timeout_s, **kwargs)
   log.info("process %d of %d, %d local / %d global devices", jax.process_index(),
            jax.process_count(), jax.local_device_count(), jax.device_count())
+
+
+def barrier(name: str, timeout_s: int = 900) -> None:
+  """Block until every process has called barrier(name); a no-op in a single process."""
+  if jax.process_count() == 1:
+    return
+  from jax._src import distributed  # noqa: PLC0415 - the coordination client has no public handle
+  distributed.global_state.client.wait_at_barrier(name, timeout_in_ms=timeout_s * 1000)
 
 
 def make_mesh(data: int = -1, fsdp: int = 1, devices: Sequence | None = None,

@@ -45,13 +45,16 @@ from drs_vpt_jax.utils.config import replace_nested
 log = logging.getLogger("drs_vpt_jax.train")
 
 
-def build_pipelines(cfg, model_config: drs_vpt.DRSVPTConfig):
-  """(train IterDataset, [(name, eval IterDataset)]) for this host's shard; every batch has
-  the same shapes (fixed Sonata caps from the point budget), so the step compiles once."""
+def build_pipelines(cfg, model_config: drs_vpt.DRSVPTConfig, shard_index: int | None = None,
+                    shard_count: int | None = None):
+  """(train IterDataset, [(name, eval IterDataset)]) for a host's shard (default this
+  process's); every batch has the same shapes (fixed Sonata caps from the point budget), so
+  the step compiles once."""
   pipe = replace_nested(pipeline.PipelineConfig(batch_size=1), cfg.data.pipeline)
   builder = ScanBuilder(model_config.num_point_tokens, model_config.token_order,
                         cfg.data.grid_size, caps=worst_case_caps(pipe.point_budget))
-  shard = dict(shard_index=jax.process_index(), shard_count=jax.process_count())
+  shard = dict(shard_index=jax.process_index() if shard_index is None else shard_index,
+               shard_count=jax.process_count() if shard_count is None else shard_count)
   pipe = replace_nested(pipe, {"seed": cfg.seed})
   sources = {name: make_source(spec) for name, spec in cfg.data.sources.items()}
   train = pipeline.build_pipeline(sources, dict(cfg.data.weights), pipe, builder, **shard)
@@ -97,13 +100,25 @@ def make_train_step(model, tx, schedule, loss_config):
   return step
 
 
-def registration_errors(out, T_gt) -> dict[str, jax.Array]:
-  """Rotation (degrees, geodesic) and translation (m) errors of the raw head and each level."""
+def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
+  """Per element [B], for the raw head and each level: rotation (degrees, geodesic),
+  translation (m) and the reprojection error (px, the median over the scan's voxels seen in
+  view 0 under the ground truth: what the refinement is trained to reduce; a voxel that leaves
+  the image or goes behind the camera counts as the image diagonal)."""
+  T_gt, K, image_hw = batch["T_cam0_scan"], batch["intrinsics"][:, 0], batch["images"].shape[2:4]
+  points, valid = batch["scan"]["coord_0"], batch["scan"]["valid_0"]
+  uv_gt, seen = geo.project(geo.transform(T_gt, points), K, image_hw)
+  seen = seen & valid
   poses = {"head": out.T_init} | {f"level_{i}": T for i, T in enumerate(out.alignment.T_levels)}
   errors = {}
   for name, T in poses.items():
     rot, trans = geo.pose_error(T, T_gt)
+    uv, inside = geo.project(geo.transform(T, points), K, image_hw)
+    diagonal = float(np.hypot(*image_hw))
+    px = jnp.where(inside, jnp.minimum(jnp.linalg.norm(uv - uv_gt, axis=-1), diagonal), diagonal)
+    px = jnp.where(seen, px, jnp.nan)
     errors[f"{name}/rot_deg"], errors[f"{name}/trans_m"] = jnp.rad2deg(rot), trans
+    errors[f"{name}/reproj_px"] = jnp.nanmedian(px, axis=-1)
   return errors
 
 
@@ -115,8 +130,8 @@ def evaluate(eval_fn, params, evals, batches: int) -> dict[str, float]:
     for _, batch in zip(range(batches), iter(dataset)):
       for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch)).items():
         collected.setdefault(k, []).append(np.asarray(v))
-    for k, v in collected.items():
-      results[f"eval/{name}/{k}_median"] = float(np.median(np.concatenate(v)))
+    for k, v in collected.items():  # NaN: an element with no voxel in view (reproj_px)
+      results[f"eval/{name}/{k}_median"] = float(np.nanmedian(np.concatenate(v)))
   return results
 
 
@@ -188,13 +203,13 @@ def train(cfg, workdir: str) -> dict[str, float]:
     start, state, _ = restored
     log.info("resumed from step %d in %s", start, ckpt.directory)
     print(f"resumed from step {start}", flush=True)
+  parallel.barrier("train_start")  # every process restored and built its data
   state = jax.device_put(state, shardings)
 
   step_fn = jax.jit(make_train_step(model, tx, schedules["default"], loss_config),
                     out_shardings=(shardings, None), donate_argnums=0)
   eval_fn = jax.jit(lambda p, b: registration_errors(
-      model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]),
-      b["T_cam0_scan"]))
+      model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]), b))
   writer = MetricWriter(workdir)
   untrained_path = os.path.join(workdir, "eval_untrained.json")
   if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
@@ -250,12 +265,14 @@ def report(results: dict[str, float]) -> str:
     model, source = source.split(":") if ":" in source else ("trained", source)
     pose, metric = pose_metric.split("/")
     rows.setdefault((model, source, pose), {})[metric] = v
-  lines = [f"{'held-out registration error (median)':40s} {'rot [deg]':>10s} {'trans [m]':>10s}"]
+  lines = [f"{'held-out registration error (median)':40s} {'rot [deg]':>10s} {'trans [m]':>10s}"
+           f" {'reproj [px]':>12s}"]
   for (model, source, pose), m in sorted(rows.items(), key=lambda r: (r[0][0] != "untrained",
                                                                        r[0][1], r[0][2])):
     lines.append(f"  {model:>9s} {source:>10s} {pose:>10s}        "
                  f"{m.get('rot_deg_median', float('nan')):10.2f} "
-                 f"{m.get('trans_m_median', float('nan')):10.3f}")
+                 f"{m.get('trans_m_median', float('nan')):10.3f} "
+                 f"{m.get('reproj_px_median', float('nan')):12.2f}")
   return "\n".join(lines)
 
 

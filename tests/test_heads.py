@@ -171,3 +171,26 @@ def test_pyramid_levels_and_weights():
   x = jnp.ones((1, 9, 11))
   feats, weights = pts.apply(pts.init(jax.random.key(0), x), x)
   assert [f.shape for f in feats] == [(1, 9, 5)] * 3 and weights[0].shape == (1, 9)
+
+
+@pytest.mark.parametrize("grid_hw", [(8, 11), (28, 37), (1, 3)])
+def test_level_pixel_maps_follow_the_dpt_upsampling(grid_hw):
+  # An image-x / image-y coordinate ramp on each skip grid, upsampled 2x by the DPT's own
+  # align_corners resize, must read a d + b at every cell d (bilinear keeps a ramp exact).
+  from drs_vpt_jax import geometry as geo
+  maps = pyramid.level_pixel_maps(grid_hw)
+  for level, (a, b) in enumerate(maps):
+    h, w = grid_hw[0] << level, grid_hw[1] << level
+    stride = 14 / (1 << level)
+    ramp_x = np.broadcast_to(stride * np.arange(w) + (stride - 1) / 2, (h, w))
+    ramp_y = np.broadcast_to((stride * np.arange(h) + (stride - 1) / 2)[:, None], (h, w))
+    ramps = jnp.asarray(np.stack([ramp_x, ramp_y], -1)[None], jnp.float32)
+    up = np.asarray(resample.resize_align_corners(ramps, (2 * h, 2 * w)))[0]
+    if min(h, w) > 1:  # a one-cell axis has no ramp to follow
+      np.testing.assert_allclose(up[0, :, 0], a[0] * np.arange(2 * w) + b[0], atol=1e-4)
+      np.testing.assert_allclose(up[:, 0, 1], a[1] * np.arange(2 * h) + b[1], atol=1e-4)
+  # The plain-resize special case of map_intrinsics is scale_intrinsics.
+  K = geo.intrinsics(300.0, 310.0, 250.0, 190.0)
+  s = (0.25, 0.5)
+  np.testing.assert_allclose(geo.map_intrinsics(K, (4.0, 2.0), (1.5, 0.5)),
+                             geo.scale_intrinsics(K, s), atol=1e-5)

@@ -104,31 +104,16 @@ SHARDED = textwrap.dedent("""
   os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
   import jax, jax.numpy as jnp, numpy as np
   from jax.sharding import NamedSharding, PartitionSpec as P
-  sys.path.insert(0, "configs")
-  import mix
-  from drs_vpt_jax import losses, parallel, train
-  from drs_vpt_jax.models import drs_vpt
-  from drs_vpt_jax.optim import OptimConfig, make_optimizer
-  from drs_vpt_jax.utils.config import replace_nested
-  cfg = mix.get_config("synthetic")
-  cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
-  cfg.data.pipeline.image_hw = (56, 70)
-  cfg.data.pipeline.point_budget = 300
-  cfg.data.pipeline.batch_size = 8
-  mc = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
-  data, _ = train.build_pipelines(cfg, mc)
-  batch = next(iter(data))
-  params = drs_vpt.init_params(mc, jax.random.key(0))["params"]
-  tx, sched = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.key(1))}
-  step = train.make_train_step(drs_vpt.DRSVPT(mc), tx, sched["default"], losses.LossConfig())
+  sys.path.insert(0, "tests")
+  from small_train import small_setup
+  from drs_vpt_jax import parallel
+  _, _, batch, state, step = small_setup(batch_size=8)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
   s1, m1 = jax.jit(step)(*one)
   mesh = parallel.make_mesh(data=4, fsdp=2)
   rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
   shard = {"step": NamedSharding(mesh, P()), "rng": NamedSharding(mesh, P()),
-           "params": parallel.param_sharding(params, mesh, rules),
+           "params": parallel.param_sharding(state["params"], mesh, rules),
            "opt_state": jax.tree.map(lambda _: NamedSharding(mesh, P()), state["opt_state"])}
   sharded_params = sum(s.spec != P() for s in jax.tree.leaves(shard["params"]))
   s8, m8 = jax.jit(step, out_shardings=(shard, None))(jax.device_put(state, shard),
@@ -154,25 +139,9 @@ def test_sharded_step_equals_one_device():
 def test_nan_batch_is_skipped():
   import jax
   import jax.numpy as jnp
-  sys.path.insert(0, os.path.join(ROOT, "configs"))
-  import mix
-  from drs_vpt_jax import losses, train
-  from drs_vpt_jax.models import drs_vpt
-  from drs_vpt_jax.optim import OptimConfig, make_optimizer
-  from drs_vpt_jax.utils.config import replace_nested
-  cfg = mix.get_config("synthetic")
-  cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
-  cfg.data.pipeline.image_hw = (56, 70)
-  cfg.data.pipeline.point_budget = 300
-  mc = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
-  data, _ = train.build_pipelines(cfg, mc)
-  batch = jax.tree.map(jnp.asarray, next(iter(data)))
-  params = drs_vpt.init_params(mc, jax.random.key(0))["params"]
-  tx, sched = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.key(1))}
-  step = jax.jit(train.make_train_step(drs_vpt.DRSVPT(mc), tx, sched["default"],
-                                       losses.LossConfig()))
+  from small_train import small_setup
+  _, _, batch, state, step = small_setup()
+  batch, step = jax.tree.map(jnp.asarray, batch), jax.jit(step)
   poisoned = dict(batch, intrinsics=batch["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
   new, metrics = step(state, poisoned)
   assert not bool(metrics["update_ok"]) and not np.isfinite(float(metrics["grad_norm"]))
@@ -181,3 +150,51 @@ def test_nan_batch_is_skipped():
   assert int(new["step"]) == 1
   good, metrics = step(state, batch)
   assert bool(metrics["update_ok"])
+
+
+MULTIPROCESS = textwrap.dedent("""
+  import os, json, sys
+  if sys.argv[1] == "one":  # one process holding both devices
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+  import jax, jax.numpy as jnp, numpy as np
+  from jax.sharding import NamedSharding, PartitionSpec as P
+  from drs_vpt_jax import parallel
+  parallel.initialize()  # joins the two processes (gloo) when JAX_COORDINATOR_ADDRESS is set
+  sys.path.insert(0, "tests")
+  from small_train import small_batch, small_setup
+  cfg, model_config, _, state, step = small_setup(batch_size=1)
+  # The global batch: the first sample of each of two hosts' data shards. Two processes
+  # read their own shard; one process reads both.
+  shards = [jax.process_index()] if jax.process_count() == 2 else [0, 1]
+  halves = [small_batch(cfg, model_config, k, 2) for k in shards]
+  batch = jax.tree.map(lambda *x: np.concatenate(x), *halves)
+  mesh = parallel.make_mesh(data=2)
+  parallel.barrier("batch_ready")
+  replicated = NamedSharding(mesh, P())
+  new, metrics = jax.jit(step, out_shardings=(replicated, replicated))(
+      jax.device_put(state, replicated), parallel.global_batch(batch, mesh))
+  leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(new["params"])]
+  print(json.dumps({"processes": jax.process_count(), "devices": jax.device_count(),
+                    "loss": float(metrics["loss"].addressable_data(0)),
+                    "params": [float(np.abs(x).sum()) for x in leaves]}))
+""")
+
+
+def test_two_processes_equal_one_process_with_two_devices():
+  run = lambda mode, **env: subprocess.Popen(
+      [sys.executable, "-c", MULTIPROCESS, mode], cwd=ROOT, env=_env(**env),
+      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  port = str(20000 + os.getpid() % 20000)
+  procs = [run("two", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+               JAX_PROCESS_ID=str(k)) for k in (0, 1)]
+  results = []
+  for p in procs + [None]:
+    p = p or run("one")  # after the pair, so that the three do not compete for the cores
+    out, err = p.communicate(timeout=900)
+    assert p.returncode == 0, err[-3000:]
+    results.append(json.loads(out.strip().splitlines()[-1]))
+  two_0, two_1, one = results
+  assert (two_0["processes"], one["processes"], two_0["devices"], one["devices"]) == (2, 1, 2, 2)
+  # The same program over the same 2-device mesh; gloo's all-reduce of two addends is exact.
+  assert two_0["loss"] == two_1["loss"] == one["loss"]
+  assert two_0["params"] == two_1["params"] == one["params"]

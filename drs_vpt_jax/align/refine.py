@@ -64,20 +64,25 @@ def _solve_batch(T: Array, points: Array, level: PyramidLevel, K: Array, damping
 
 def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Array,
            image_hw: tuple[int, int], config: AlignConfig = AlignConfig(),
-           damping: Array | float = 0.0) -> RefineResult:
+           damping: Array | float = 0.0,
+           pixel_maps: Sequence[tuple[tuple[float, float], tuple[float, float]]] | None = None
+           ) -> RefineResult:
   """Refine T_cam_scan [B, 4, 4] for scan points [B, N, 3] (scan frame).
 
   levels: coarse to fine. K [B, 3, 3] at image resolution image_hw = (H, W).
   damping: lambda per level, broadcastable to [L, 6] (0 = Gauss-Newton).
+  pixel_maps: per level ((a_x, a_y), (b_x, b_y)): cell d of the map sits at image pixel
+  a d + b (`geometry.map_intrinsics`); None: every map is the image resized (level_intrinsics).
   """
   damping = jnp.broadcast_to(jnp.asarray(damping, T_init.dtype), (len(levels), 6))
   T = T_init
   outputs = []
-  for lam, level in zip(damping, levels):
+  for i, (lam, level) in enumerate(zip(damping, levels)):
     if config.normalize_features:
       level = level._replace(point_features=_l2_normalize(level.point_features),
                              image_features=_l2_normalize(level.image_features))
-    K_level = level_intrinsics(K, image_hw, level.image_features.shape[1:3])
+    K_level = (level_intrinsics(K, image_hw, level.image_features.shape[1:3])
+               if pixel_maps is None else geo.map_intrinsics(K, *pixel_maps[i]))
     T, failed, trace = _solve_batch(T, points, level, K_level, lam, config)
     outputs.append((T, failed, trace))
     if config.detach_between_levels:

@@ -36,6 +36,16 @@ def scale_intrinsics(K: Array, scale_xy) -> Array:
   return intrinsics(f[..., 0], f[..., 1], c[..., 0], c[..., 1], K.dtype)
 
 
+def map_intrinsics(K: Array, scale_xy, offset_xy) -> Array:
+  """K of a feature map whose cell d sits at image pixel x = a d + b (per axis, pixel centres):
+  f' = f / a, c' = (c - b) / a. scale_intrinsics(K, s) is a = 1 / s, b = (1 / s - 1) / 2."""
+  a = jnp.broadcast_to(jnp.asarray(scale_xy, K.dtype), K.shape[:-2] + (2,))
+  b = jnp.broadcast_to(jnp.asarray(offset_xy, K.dtype), K.shape[:-2] + (2,))
+  f, c = focal_center(K)
+  f, c = f / a, (c - b) / a
+  return intrinsics(f[..., 0], f[..., 1], c[..., 0], c[..., 1], K.dtype)
+
+
 def in_image(uv: Array, image_hw: tuple[int, int], border: float = 0.0) -> Array:
   """Whether uv [..., 2] lies in [border, size - 1 - border] on both axes."""
   h, w = image_hw

@@ -28,13 +28,14 @@ from drs_vpt_jax.align.refine import RefineResult, initial_pose, refine
 from drs_vpt_jax.align.solver import damping_from_logit
 from drs_vpt_jax.models.heads.dpt import DPTConfig, DPTFeature, DPTRegressor, dense_adaptor
 from drs_vpt_jax.models.heads.pose import PoseHead
-from drs_vpt_jax.models.heads.pyramid import ImagePyramid, PointPyramid, PyramidConfig
+from drs_vpt_jax.models.heads.pyramid import (ImagePyramid, PointPyramid, PyramidConfig,
+                                              level_pixel_maps)
 from drs_vpt_jax.models.heads.scale import ScaleHead
 from drs_vpt_jax.models.heads.scan import GatedFusion, ScanHead
 from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
 from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
 from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
-from drs_vpt_jax.models.vit import VARIANTS, DinoV2, ViTConfig
+from drs_vpt_jax.models.vit import PATCH, VARIANTS, DinoV2, ViTConfig
 from drs_vpt_jax.utils.config import replace_nested
 from drs_vpt_jax.utils.tree import flat_shapes
 
@@ -249,8 +250,9 @@ class DRSVPT(nn.Module):
     if align:
       levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
                                               image_weights)]
+      grid_hw = (image_hw[0] // PATCH, image_hw[1] // PATCH)
       alignment = refine(T_init, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
-                         damping)
+                         damping, level_pixel_maps(grid_hw, c.pyramid.levels, PATCH))
     return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
 
   def _damping(self) -> Array | float:

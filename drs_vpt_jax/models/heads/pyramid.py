@@ -40,6 +40,29 @@ class PyramidConfig:
     return len(self.image_channels)
 
 
+def level_pixel_maps(grid_hw: tuple[int, int], levels: int = 3, patch: int = 14
+                     ) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+  """Where the image pyramid's cells sit in the image, per level coarse to fine: cell d at
+  pixel a d + b, as ((a_x, a_y), (b_x, b_y)) (pixel centres), for a patch grid grid_hw.
+
+  Level l reads DPT path p_(3-l): the fusion of a skip grid of m = 2^l n cells (stride
+  s = patch / 2^l, cell j centred at s j + (s - 1) / 2) upsampled 2x with align_corners, which
+  puts cell d at j = d (m - 1) / (2m - 1). So a = s (m - 1) / (2m - 1), slightly less than s / 2:
+  treating the map as the image resized would be a zoom of 1 - (2m - 2) / (2m - 1), 4.8 % at
+  n = 11 patches, which the solver answers with a translation along the optical axis.
+  A one-cell grid (m = 1) has no such geometry; it falls back to a plain resize.
+  """
+  maps = []
+  for level in range(levels):
+    a, b = [], []
+    for n in (grid_hw[1], grid_hw[0]):
+      m, stride = n << level, patch / (1 << level)
+      a.append(stride * (m - 1) / (2 * m - 1) if m > 1 else stride / 2)
+      b.append((stride - 1) / 2 if m > 1 else (stride / 2 - 1) / 2)
+    maps.append((tuple(a), tuple(b)))
+  return maps
+
+
 def _split(out: Array, dim: int) -> tuple[Array, Array]:
   return out[..., :dim], jax.nn.sigmoid(out[..., dim])
 

@@ -1,0 +1,372 @@
+"""Classical mode: the Gauss-Newton engine driven by hand-crafted edge features, no weights.
+
+Targetless camera-LiDAR calibration refinement from a nearby initial guess: scan points on
+depth discontinuities (occluding contours) should project onto image edges.
+
+  image, per level (map size / image size in `level_scales`): grayscale, area-downsampled,
+    Gaussian-smoothed Sobel magnitude thinned by non-maximum suppression; the strongest
+    `edge_fraction` of pixels are edges. The one-channel map is a truncated, lightly smoothed
+    chamfer distance F_I = min(DT / tau, 1), DT the Euclidean distance (level pixels) to the
+    nearest edge: linear near an edge, so a Gauss-Newton step moves a point by its distance,
+    and flat beyond tau, so far clutter exerts no pull.
+  scan: for each point, the range jump to its k nearest viewing rays from the scan origin
+    (k-NN on unit directions, so any unordered cloud works, not only ring-ordered sweeps), in
+    the spirit of Levinson & Thrun (RSS 2013). A jump counts when the point is in front of a
+    neighbour by `min_jump` metres and `min_rel_jump` of its range, and the neighbour on the
+    opposite side is not nearer by a comparable amount (that keeps occluding contours and thin
+    poles, and drops surfaces seen at grazing angles such as distant ground). Weight
+    sqrt(min(jump, cap) / cap); only points seen from T_init, the `max_points` strongest.
+
+Residual per edge point: r = 0 - F_I(pi(K T P)) (one channel, so `normalize_features` is off:
+normalising a single channel would make it constant). The objective has a narrow basin (about
+half a degree) and rotation and translation trade off along a valley, so the search is
+  - multi-start: a grid of rotations about T_init (`start_steps` x `start_spacing_deg`), all
+    refined in one batched call of `align.refine`, the lowest final cost wins;
+  - staged: each stage is (level, free parameters); the others are held by a large damping.
+    Depth (t_z) is always held: one frame barely observes it.
+Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length); one
+frame constrains translation weakly, so expect little translation gain.
+
+Conventions: OpenCV camera (+x right, +y down, +z forward), T_cam_scan maps scan points into
+the camera, K at the image's resolution, poses perturbed on the left (camera frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import ndimage, spatial
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
+from drs_vpt_jax.align.refine import level_intrinsics, refine
+from drs_vpt_jax.align.robust import RobustKernel
+
+FROZEN = 1e4  # Marquardt damping that holds a parameter (relative to its Hessian diagonal)
+FREE = {"rot": (0, 0, 0, 1, 1, 1), "xy": (1, 1, 0, 0, 0, 0), "rot+xy": (1, 1, 0, 1, 1, 1)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassicalConfig:
+  """Settings of the classical mode (hashable: one compilation per config and image size)."""
+  level_scales: tuple[float, ...] = (0.5, 1.0)  # map size / image size, each 1 / integer
+  edge_sigma: tuple[float, ...] = (1.0, 1.0)  # Gaussian smoothing before Sobel, level px
+  edge_fraction: tuple[float, ...] = (0.1, 0.1)  # share of image pixels that are edges
+  tau: tuple[float, ...] = (3.0, 3.0)  # chamfer truncation, level px
+  dt_smoothing: float = 0.7  # Gaussian smoothing of the chamfer map, level px
+  # (level index, free parameters) in order; see FREE.
+  stages: tuple[tuple[int, str], ...] = ((0, "rot"), (0, "rot+xy"), (1, "rot+xy"))
+  num_iters: int = 10  # Gauss-Newton iterations per stage
+  robust: RobustKernel = RobustKernel("cauchy", 0.3)  # on r in [0, 1]
+  damping: float = 1.0  # Marquardt lambda of the free parameters
+  # Starts: rotations by i * spacing about the camera axes (x pitch, y yaw, z roll), |i| <=
+  # steps. Roll moves pixels least, so it is left to the local iterations.
+  start_spacing_deg: float = 0.75
+  start_steps: tuple[int, int, int] = (2, 2, 0)
+  max_points: int = 3000  # edge-point budget (padded: fixed shapes)
+  neighbours: int = 8  # k of the k-NN on viewing rays
+  max_neighbour_deg: float = 1.0  # farther rays are not neighbours
+  min_jump: float = 0.5  # metres
+  min_rel_jump: float = 0.1  # of the point's range
+  max_ramp: float = 0.3  # opposite neighbour nearer by more than this x jump: a slope, no edge
+  jump_cap: float = 5.0  # metres
+  range_limits: tuple[float, float] = (1.0, 80.0)  # metres from the scan origin
+  view_margin: float = 0.05  # share of the image size kept around the view at T_init
+  min_edge_points: int = 50  # fewer: no refinement, failed
+  canvas_multiple: int = 32  # maps are padded to multiples of this (shared shapes)
+  border: float = 2.0  # level px
+
+  def __post_init__(self):
+    n = len(self.level_scales)
+    if n == 0 or not len(self.edge_sigma) == len(self.edge_fraction) == len(self.tau) == n:
+      raise ValueError("level_scales, edge_sigma, edge_fraction and tau need one entry per level")
+    if not self.stages:
+      raise ValueError("stages must not be empty")
+    for level, free in self.stages:
+      if not 0 <= level < n or free not in FREE:
+        raise ValueError(f"stage ({level}, {free!r}): level must index level_scales and free "
+                         f"be one of {sorted(FREE)}")
+
+  def align_config(self) -> AlignConfig:
+    return AlignConfig(num_iters=self.num_iters, robust=self.robust, border=self.border,
+                       min_points=10, normalize_features=False)
+
+
+class ClassicalResult(NamedTuple):
+  T_cam_scan: np.ndarray  # [4, 4] refined; T_init where failed
+  T_stages: np.ndarray  # [S, 4, 4] after each stage (of the winning start)
+  failed: bool  # too few edge points, or no start refined without a solver failure
+  cost: float  # mean robust cost of the result at the last stage's level
+  image_features: list[np.ndarray]  # per level [h, w, 1] chamfer map F_I (canvas size)
+  points: np.ndarray  # [M, 3] the edge points used (scan frame)
+  point_weights: np.ndarray  # [M]
+  discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
+
+
+# ------------------------------------------------------------------------------ validation
+
+
+def _check_inputs(image, K, points, T_init) -> None:
+  if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 16:
+    raise ValueError(f"image must be an H x W x 3 RGB array (H, W >= 16), got shape {image.shape}")
+  if image.dtype != np.uint8:
+    raise ValueError(f"image must be uint8 RGB, got dtype {image.dtype}")
+  if (K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0
+      or not np.allclose(K[2], [0, 0, 1])):
+    raise ValueError(f"K must be a finite pinhole 3x3 with fx, fy > 0 and last row 0 0 1, got "
+                     f"{np.round(K, 3).tolist()}")
+  if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+    raise ValueError(f"points must be a non-empty N x 3 array, got shape {points.shape}")
+  if not np.all(np.isfinite(points)):
+    raise ValueError(f"points has {int(np.sum(~np.isfinite(points).all(1)))} non-finite rows")
+  R = T_init[:3, :3] if T_init.shape == (4, 4) else None
+  if (R is None or not np.all(np.isfinite(T_init)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4)
+      or np.linalg.det(R) <= 0 or not np.allclose(T_init[3], [0, 0, 0, 1])):
+    raise ValueError(f"T_init must be a finite rigid 4x4 pose, got {np.round(T_init, 4).tolist()}")
+
+
+# ------------------------------------------------------------------------------- image side
+
+
+def grayscale(image: np.ndarray) -> np.ndarray:
+  """uint8 [H, W, 3] RGB -> float32 [H, W] in [0, 1] (Rec. 601 luma)."""
+  return (np.asarray(image, np.float32) @ np.float32([0.299, 0.587, 0.114])) / 255.0
+
+
+def _thin(mag: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+  """Non-maximum suppression across the gradient direction (4 sectors): thinned magnitude."""
+  sector = np.round(np.mod(np.arctan2(gy, gx), np.pi) / (np.pi / 4)).astype(int) % 4
+  h, w = mag.shape
+  p = np.pad(mag, 1)
+  at = lambda dy, dx: p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+  keep = np.zeros(mag.shape, bool)
+  for s, (dy, dx) in enumerate([(0, 1), (1, 1), (1, 0), (1, -1)]):  # across x, diag, y, anti
+    keep |= (sector == s) & (mag >= at(dy, dx)) & (mag >= at(-dy, -dx))
+  return np.where(keep, mag, 0.0)
+
+
+def edge_strength(gray: np.ndarray, sigma: float) -> np.ndarray:
+  """Thinned Sobel magnitude [h, w] of the gray image smoothed by a Gaussian of `sigma` px."""
+  smooth = ndimage.gaussian_filter(gray, sigma, mode="nearest") if sigma > 0 else gray
+  gx = ndimage.sobel(smooth, 1, mode="nearest")
+  gy = ndimage.sobel(smooth, 0, mode="nearest")
+  return _thin(np.hypot(gx, gy), gx, gy)
+
+
+def chamfer_map(strength: np.ndarray, valid: np.ndarray, fraction: float, tau: float,
+                smoothing: float) -> np.ndarray:
+  """F_I = smooth(min(DT / tau, 1)) [h, w], DT to the strongest `fraction` of valid pixels."""
+  values = strength[valid]
+  threshold = max(np.quantile(values, 1.0 - fraction), 1e-6) if values.size else np.inf
+  edges = valid & (strength >= threshold)
+  if not edges.any():
+    return np.ones(strength.shape, np.float32)
+  f = np.minimum(ndimage.distance_transform_edt(~edges) / tau, 1.0)
+  return ndimage.gaussian_filter(f, smoothing).astype(np.float32) if smoothing > 0 else f
+
+
+def canvas_hw(image_hw: tuple[int, int], multiple: int) -> tuple[int, int]:
+  return tuple(-(-s // multiple) * multiple for s in image_hw)
+
+
+def _downsample(x: np.ndarray, factor: int) -> np.ndarray:
+  h, w = x.shape
+  return x.reshape(h // factor, factor, w // factor, factor).mean((1, 3))
+
+
+def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalConfig()
+                       ) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
+  """Per level: F_I [h, w, 1] and pixel weights [h, w] (0 off the image); the canvas (H', W').
+
+  The image is edge-padded to a canvas of `canvas_multiple`, so every level is an exact
+  integer downsampling (area) and K needs no change at full resolution.
+  """
+  h, w = image.shape[:2]
+  ch, cw = canvas_hw((h, w), config.canvas_multiple)
+  gray = np.pad(grayscale(image), ((0, ch - h), (0, cw - w)), mode="edge")
+  inside = np.zeros((ch, cw), np.float32)
+  inside[:h, :w] = 1.0
+  feats, weights = [], []
+  for scale, sigma, frac, tau in zip(config.level_scales, config.edge_sigma,
+                                     config.edge_fraction, config.tau):
+    factor = round(1 / scale)
+    if abs(factor * scale - 1) > 1e-6 or ch % factor or cw % factor:
+      raise ValueError(f"level scale {scale} must be 1/n with n dividing the canvas {ch}x{cw}")
+    g, valid = _downsample(gray, factor), _downsample(inside, factor) > 0.999
+    f = chamfer_map(edge_strength(g, sigma), valid, frac, tau, config.dt_smoothing)
+    feats.append(f[..., None])
+    weights.append(valid.astype(np.float32))
+  return feats, weights, (ch, cw)
+
+
+# -------------------------------------------------------------------------------- scan side
+
+
+def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: float = 1.0,
+                        max_ramp: float = 0.3) -> np.ndarray:
+  """Range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none.
+
+  Rays are unit directions from the scan origin and neighbours their k nearest within
+  `max_angle_deg`. A jump to neighbour j counts only if the neighbour most opposite to j (in
+  ray space) is not nearer by `max_ramp` x jump or more: occluding contours and thin objects
+  (farther on both sides) pass, surfaces seen at grazing angles (range growing steadily
+  across the rays, e.g. distant ground) do not.
+  """
+  n = len(points)
+  rng = np.linalg.norm(points, axis=1)
+  rays = points / np.maximum(rng, 1e-9)[:, None]
+  k = min(neighbours + 1, n)
+  chord = 2 * np.sin(np.deg2rad(max_angle_deg) / 2)
+  _, idx = spatial.cKDTree(rays).query(rays, k, distance_upper_bound=chord)
+  idx = np.asarray(idx).reshape(n, k)[:, 1:]  # drop the point itself
+  missing = idx == n
+  idx = np.where(missing, np.arange(n)[:, None], idx)
+  offset = rays[idx] - rays[:, None]  # [N, k, 3]
+  offset /= np.maximum(np.linalg.norm(offset, axis=-1, keepdims=True), 1e-12)
+  cos = np.einsum("nid,njd->nij", offset, offset)
+  cos = np.where(missing[:, None, :] | missing[:, :, None], 1.0, cos)
+  opposite = np.argmin(cos, -1)  # [N, k]
+  has_opposite = np.take_along_axis(cos, opposite[..., None], -1)[..., 0] < -0.5
+  r_nb = rng[idx]
+  jump = r_nb - rng[:, None]
+  nearer = rng[:, None] - np.take_along_axis(r_nb, opposite, -1)
+  ok = ~missing & has_opposite & (nearer < max_ramp * jump)
+  return np.maximum(np.where(ok, jump, 0.0).max(1, initial=0.0), 0.0)
+
+
+def in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+            margin: float = 0.0) -> np.ndarray:
+  """[N] bool: in front (z > 0.1 m) and inside the image grown by `margin` x its size."""
+  cam = points @ T[:3, :3].T + T[:3, 3]
+  z = np.maximum(cam[:, 2], 1e-6)
+  u, v = K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]
+  h, w = image_hw
+  mu, mv = margin * w, margin * h
+  return (cam[:, 2] > 0.1) & (u > -mu) & (u < w - 1 + mu) & (v > -mv) & (v < h - 1 + mv)
+
+
+def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+                config: ClassicalConfig = ClassicalConfig()
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(edge points [M, 3], weights [M] in (0, 1], jump [N] of all points), M <= max_points.
+
+  Discontinuities are computed among the points seen from T_init (plus a margin) only.
+  """
+  rng = np.linalg.norm(points, axis=1)
+  near, far = config.range_limits
+  seen = in_view(points, T_init, K, image_hw, config.view_margin) & (rng > near) & (rng < far)
+  jump = np.zeros(len(points))
+  if seen.sum() > 1:
+    jump[seen] = depth_discontinuity(points[seen], config.neighbours, config.max_neighbour_deg,
+                                     config.max_ramp)
+  edge = (jump > config.min_jump) & (jump > config.min_rel_jump * rng)
+  weight = np.where(edge, np.sqrt(np.minimum(jump, config.jump_cap) / config.jump_cap), 0.0)
+  order = np.argsort(-weight, kind="stable")[:min(config.max_points, int(edge.sum()))]
+  return points[order], weight[order], jump
+
+
+# ---------------------------------------------------------------------------------- solver
+
+
+def start_rotations(spacing_deg: float, steps: tuple[int, int, int]) -> np.ndarray:
+  """Rotation vectors [S, 3] (rad, camera frame) i * spacing, |i_axis| <= steps; zero first."""
+  axes = [np.arange(-n, n + 1) * np.deg2rad(spacing_deg) for n in steps]
+  grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+  return grid[np.argsort(np.linalg.norm(grid, axis=1), kind="stable")]
+
+
+def _rotation(omega: np.ndarray) -> np.ndarray:
+  """4x4 pose of the rotation vector omega [3] (Rodrigues, float64)."""
+  theta = np.linalg.norm(omega)
+  T = np.eye(4)
+  if theta > 0:
+    k = np.cross(np.eye(3), omega / theta)  # [omega / theta]_x
+    T[:3, :3] = np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k
+  return T
+
+
+def perturbation(rng: np.random.Generator, rot_deg: tuple[float, float] = (1.0, 2.0),
+                 trans_m: tuple[float, float] = (0.1, 0.2)) -> np.ndarray:
+  """A random left perturbation [4, 4]: angle ~ U(rot_deg) about a random axis, offset ~
+  U(trans_m) along a random direction (camera frame). T_init = perturbation @ T_true."""
+  axis, direction = rng.normal(size=3), rng.normal(size=3)
+  D = _rotation(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(*rot_deg)))
+  D[:3, 3] = direction / np.linalg.norm(direction) * rng.uniform(*trans_m)
+  return D
+
+
+def _cost(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+          config: ClassicalConfig) -> jax.Array:
+  """Mean robust cost of one pose at one level; points out of view count as residual 1."""
+  h, w = level.image_features.shape[:2]
+  uv, valid = geo.project(geo.transform(T, points), K, (h, w), config.border)
+  r = jnp.where(valid, geo.bilinear_sample(level.image_features, uv)[0][:, 0], 1.0)
+  rho, _ = config.robust(r * r)
+  return jnp.sum(level.point_weights * rho) / jnp.maximum(jnp.sum(level.point_weights), 1e-9)
+
+
+@functools.lru_cache(maxsize=8)
+def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
+  """jit: (starts [S, 4, 4], points [N, 3], levels (unbatched), K [3, 3]) ->
+  (T_stages [S, stages, 4, 4], failed [S], cost [S])."""
+  align_config = config.align_config()
+  damping = jnp.asarray([np.where(FREE[free], config.damping, FROZEN)
+                         for _, free in config.stages], jnp.float32)
+  last = config.stages[-1][0]
+
+  def one(T, P, levels, K):
+    staged = [jax.tree.map(lambda x: x[None], levels[i]) for i, _ in config.stages]
+    out = refine(T[None], P[None], staged, K[None], canvas, align_config, damping)
+    K_last = level_intrinsics(K, canvas, levels[last].image_features.shape[:2])
+    return out.T_levels[:, 0], out.failed[0], _cost(out.T_cam_scan[0], P, levels[last], K_last,
+                                                     config)
+
+  return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+
+
+def _padded(points: np.ndarray, weights: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+  P, w = np.zeros((n, 3), np.float32), np.zeros(n, np.float32)
+  P[:, 2] = 1.0  # padding: zero weight, in front of the camera
+  P[:len(points)], w[:len(points)] = points, weights
+  return P, w
+
+
+def register_classical(image: np.ndarray, K: np.ndarray, points: np.ndarray,
+                       T_init: np.ndarray, config: ClassicalConfig = ClassicalConfig()
+                       ) -> ClassicalResult:
+  """Refine T_cam_scan [4, 4] from a nearby T_init by aligning scan depth edges to image edges.
+
+  image uint8 [H, W, 3] RGB; K [3, 3] at that resolution; points [N, 3] in the scan frame (its
+  origin is the sensor, from which ranges are measured); T_init [4, 4] maps scan points into
+  the camera. Raises ValueError naming a bad input. Never returns NaN: on failure
+  T_cam_scan = T_init and failed = True.
+  """
+  image, K, points, T_init = (np.asarray(x) for x in (image, K, points, T_init))
+  _check_inputs(image, K, points, T_init)
+  K, T_init, points = (np.asarray(x, np.float64) for x in (K, T_init, points))
+  feats, pix_w, canvas = image_feature_maps(image, config)
+  sel, w, jump = edge_points(points, T_init, K, image.shape[:2], config)
+  if len(sel) < config.min_edge_points:
+    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
+    return ClassicalResult(T_init, stages, True, float("nan"), feats, sel, w, jump)
+  P, w_pad = _padded(sel, w, config.max_points)
+  zeros = jnp.zeros((config.max_points, 1), jnp.float32)
+  levels = [PyramidLevel(zeros, jnp.asarray(w_pad), jnp.asarray(f), jnp.asarray(pw))
+            for f, pw in zip(feats, pix_w)]
+  starts = np.stack([_rotation(o) @ T_init
+                     for o in start_rotations(config.start_spacing_deg, config.start_steps)])
+  out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
+                                jnp.asarray(K, jnp.float32))
+  T_all, failed_all, cost = (np.asarray(x) for x in out)
+  ok = ~failed_all & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3))
+  if not ok.any():
+    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
+    return ClassicalResult(T_init, stages, True, float("nan"), feats, sel, w, jump)
+  best = int(np.argmin(np.where(ok, cost, np.inf)))
+  T_stages = T_all[best].astype(np.float64)
+  return ClassicalResult(T_stages[-1], T_stages, False, float(cost[best]), feats, sel, w, jump)

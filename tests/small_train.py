@@ -1,0 +1,45 @@
+"""The small synthetic training set-up shared by the training tests and their subprocesses."""
+
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def small_config(batch_size: int = 2):
+  """configs/mix.py:synthetic at one 56 x 70 view and 300 points, and its model config."""
+  sys.path.insert(0, os.path.join(ROOT, "configs"))
+  import mix
+  from drs_vpt_jax.models import drs_vpt
+  cfg = mix.get_config("synthetic")
+  cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
+  cfg.data.pipeline.image_hw = (56, 70)
+  cfg.data.pipeline.point_budget = 300
+  cfg.data.pipeline.batch_size = batch_size
+  return cfg, drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
+
+
+def small_batch(cfg, model_config, shard_index=None, shard_count=None):
+  """The first training batch (NumPy) of a host's data shard (default this process's)."""
+  from drs_vpt_jax import train
+  data, _ = train.build_pipelines(cfg, model_config, shard_index, shard_count)
+  return next(iter(data))
+
+
+def small_setup(batch_size: int = 2):
+  """(config, model config, first batch, fresh train state, un-jitted train step)."""
+  from drs_vpt_jax import losses, train
+  from drs_vpt_jax.models import drs_vpt
+  from drs_vpt_jax.optim import OptimConfig, make_optimizer
+  from drs_vpt_jax.utils.config import replace_nested
+  cfg, model_config = small_config(batch_size)
+  params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
+           "rng": jax.random.key_data(jax.random.key(1))}
+  step = train.make_train_step(drs_vpt.DRSVPT(model_config), tx, schedules["default"],
+                               losses.LossConfig())
+  return cfg, model_config, small_batch(cfg, model_config), state, step
