@@ -8,8 +8,9 @@ r"""Register camera images to a scan from the command line; write the pose and p
       --calib 000000.txt --out out/classical      # refine the calibration, no weights
 
 Scans: .bin (KITTI float32 x y z i), .npy ([N, >=3]), .ply, .pcd. --calib: a KITTI calib file
-(object or odometry layout) gives K of --camera and, as a reference or as the classical mode's
-initial guess, T_cam_scan; --init-pose FILE (a 4x4 text matrix) overrides the latter.
+(object or odometry layout) gives K of --camera and the reference T_cam_scan (errors are
+reported against it); --init-pose FILE (a 4x4 text matrix) is the classical mode's initial
+guess (default: the reference).
 
 Writes DIR/pose.json (T_cam0_scan, the raw head's T_init, per-level poses; with a reference
 pose, its rotation and translation errors) and pictures: overlay.png (the scan on image 0
@@ -70,8 +71,9 @@ def read_pose(path: str) -> np.ndarray:
   return T
 
 
-def load_inputs(args) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-  """(images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference T_cam_scan or None)."""
+def load_inputs(args):
+  """(images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference T_cam_scan or None,
+  initial guess T_cam_scan or None)."""
   from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
   scan, _ = read_scan(args.scan, "--scan")
   if len(scan) == 0:
@@ -86,9 +88,8 @@ def load_inputs(args) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | 
     K = parse_intrinsics(args.intrinsics)
   else:
     raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
-  if args.init_pose:
-    T_ref = read_pose(args.init_pose)
-  return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref
+  T_guess = read_pose(args.init_pose) if args.init_pose else T_ref
+  return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref, T_guess
 
 
 def run_learned(args, images, intrinsics, scan) -> Result:
@@ -112,10 +113,15 @@ def run_classical(args, images, intrinsics, scan, T_init) -> Result:
     raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
                      "--init-pose")
   r = classical.register_classical(images[0], intrinsics[0], scan, T_init)
-  confidences = {f"edge map level {i}": np.linalg.norm(f, axis=-1)
-                 for i, f in enumerate(r.image_features)}
-  return Result(images[0], intrinsics[0], r.points, T_init, r.T_cam_scan, r.T_levels, r.failed,
-                r.image_features, r.point_features, confidences)
+  h, w = images.shape[1:3]
+  maps = [f[:h * f.shape[0] // r.image_features[-1].shape[0],
+            :w * f.shape[1] // r.image_features[-1].shape[1]] for f in r.image_features]
+  # An edge point's target value on the chamfer map is 0 (on an edge).
+  targets = [np.zeros((len(r.points), 1), np.float32) for _ in maps]
+  confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
+      "edge map (full resolution)": classical.edge_strength(classical.grayscale(images[0]), 1.0)}
+  return Result(images[0], intrinsics[0], r.points, T_init, r.T_cam_scan, r.T_stages, r.failed,
+                maps, targets, confidences)
 
 
 def pose_record(result: Result, T_ref: np.ndarray | None) -> dict:
@@ -216,7 +222,7 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--intrinsics", help="fx,fy,cx,cy of the images (pixels)")
   p.add_argument("--calib", help="KITTI calib file (object or odometry layout)")
   p.add_argument("--camera", type=int, default=2, help="camera of --calib (P2, P3, ...)")
-  p.add_argument("--init-pose", help="4x4 T_cam_scan text file: reference / initial guess")
+  p.add_argument("--init-pose", help="4x4 T_cam_scan text file: the classical mode's guess")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")
@@ -228,8 +234,8 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(argv)
   try:
-    images, intrinsics, scan, T_ref = load_inputs(args)
-    result = (run_classical(args, images, intrinsics, scan, T_ref) if args.mode == "classical"
+    images, intrinsics, scan, T_ref, T_guess = load_inputs(args)
+    result = (run_classical(args, images, intrinsics, scan, T_guess) if args.mode == "classical"
               else run_learned(args, images, intrinsics, scan))
     record = pose_record(result, T_ref)
   except (ValueError, BadSample, FileNotFoundError) as e:

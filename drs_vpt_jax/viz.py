@@ -93,9 +93,12 @@ def save_png(path: str, image: np.ndarray) -> str:
 
 def similarity_map(image_features: np.ndarray, query: np.ndarray) -> np.ndarray:
   """Cosine similarity [h, w] in [-1, 1] of a point feature query [D] with every pixel of
-  image_features [h, w, D] (the paper's Fig. 3 heatmaps)."""
+  image_features [h, w, D] (the paper's Fig. 3 heatmaps). For D = 1 (scalar features, e.g.
+  the classical mode's chamfer map), where a cosine is only a sign: 1 - |f - q|, clipped."""
   f = np.asarray(image_features, np.float64)
   q = np.asarray(query, np.float64)
+  if f.shape[-1] == 1:
+    return np.clip(1.0 - np.abs(f[..., 0] - q[0]), -1.0, 1.0)
   f = f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-12)
   return f @ (q / max(float(np.linalg.norm(q)), 1e-12))
 

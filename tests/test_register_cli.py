@@ -86,3 +86,17 @@ def test_non_finite_pose_is_never_written():
                            False, [], [], {})
   with pytest.raises(ValueError, match="not finite"):
     register.pose_record(result, None)
+
+
+def test_classical_mode_refines_a_perturbed_calibration(tmp_path):
+  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.data.kitti import read_calibration
+  _, T_true = read_calibration(FRAME["calib"], 2)
+  delta = classical.perturbation(np.random.default_rng(3))  # 1-2 deg, 10-20 cm
+  np.savetxt(tmp_path / "guess.txt", delta @ T_true)
+  out = tmp_path / "classical"
+  assert register.main(_args(out, mode="classical", init_pose=tmp_path / "guess.txt")) == 0
+  record = _check_outputs(out)
+  errors = record["errors"]
+  final = errors[f"level_{len(record['T_levels']) - 1}"]
+  assert errors["init"]["rot_deg"] > 0.9 and final["rot_deg"] < errors["init"]["rot_deg"]

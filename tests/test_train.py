@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -184,7 +185,9 @@ def test_two_processes_equal_one_process_with_two_devices():
   run = lambda mode, **env: subprocess.Popen(
       [sys.executable, "-c", MULTIPROCESS, mode], cwd=ROOT, env=_env(**env),
       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-  port = str(20000 + os.getpid() % 20000)
+  with socket.socket() as s:  # a free port for the coordinator
+    s.bind(("127.0.0.1", 0))
+    port = str(s.getsockname()[1])
   procs = [run("two", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                JAX_PROCESS_ID=str(k)) for k in (0, 1)]
   results = []

@@ -11,11 +11,12 @@ depth discontinuities (occluding contours) should project onto image edges.
     and flat beyond tau, so far clutter exerts no pull.
   scan: for each point, the range jump to its k nearest viewing rays from the scan origin
     (k-NN on unit directions, so any unordered cloud works, not only ring-ordered sweeps), in
-    the spirit of Levinson & Thrun (RSS 2013). A jump counts when the point is in front of a
-    neighbour by `min_jump` metres and `min_rel_jump` of its range, and the neighbour on the
-    opposite side is not nearer by a comparable amount (that keeps occluding contours and thin
-    poles, and drops surfaces seen at grazing angles such as distant ground). Weight
-    sqrt(min(jump, cap) / cap); only points seen from T_init, the `max_points` strongest.
+    the spirit of Levinson & Thrun (RSS 2013). A jump counts when the point is in front of an
+    adjacent neighbour (none nearer in about the same direction) by `min_jump` metres and
+    `min_rel_jump` of its range, and the neighbour on the opposite side is not nearer by a
+    comparable amount: occluding contours (one point wide) and thin poles pass, surfaces seen
+    at grazing angles such as distant ground do not. Weight sqrt(min(jump, cap) / cap); only
+    points seen from T_init (plus a margin), the `max_points` strongest.
 
 Residual per edge point: r = 0 - F_I(pi(K T P)) (one channel, so `normalize_features` is off:
 normalising a single channel would make it constant). The objective has a narrow basin (about
@@ -24,8 +25,11 @@ half a degree) and rotation and translation trade off along a valley, so the sea
     refined in one batched call of `align.refine`, the lowest final cost wins;
   - staged: each stage is (level, free parameters); the others are held by a large damping.
     Depth (t_z) is always held: one frame barely observes it.
-Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length); one
-frame constrains translation weakly, so expect little translation gain.
+Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
+frame constrains translation weakly, so expect little translation gain: on the three shared
+KITTI frames (benchmarks/classical_kitti.py) the rotation error falls in over 90 % of 1-2 deg /
+10-20 cm perturbations, to about 0.7 deg at the median, while the median translation error
+stays where it was.
 
 Conventions: OpenCV camera (+x right, +y down, +z forward), T_cam_scan maps scan points into
 the camera, K at the image's resolution, poses perturbed on the left (camera frame).
@@ -48,6 +52,7 @@ from drs_vpt_jax.align.refine import level_intrinsics, refine
 from drs_vpt_jax.align.robust import RobustKernel
 
 FROZEN = 1e4  # Marquardt damping that holds a parameter (relative to its Hessian diagonal)
+# Free components of the twist (v_x, v_y, v_z, omega_x, omega_y, omega_z) per kind of stage.
 FREE = {"rot": (0, 0, 0, 1, 1, 1), "xy": (1, 1, 0, 0, 0, 0), "rot+xy": (1, 1, 0, 1, 1, 1)}
 
 
@@ -101,7 +106,7 @@ class ClassicalResult(NamedTuple):
   T_cam_scan: np.ndarray  # [4, 4] refined; T_init where failed
   T_stages: np.ndarray  # [S, 4, 4] after each stage (of the winning start)
   failed: bool  # too few edge points, or no start refined without a solver failure
-  cost: float  # mean robust cost of the result at the last stage's level
+  cost: float  # mean robust cost of the result at the last stage's level (inf if failed)
   image_features: list[np.ndarray]  # per level [h, w, 1] chamfer map F_I (canvas size)
   points: np.ndarray  # [M, 3] the edge points used (scan frame)
   point_weights: np.ndarray  # [M]
@@ -111,7 +116,8 @@ class ClassicalResult(NamedTuple):
 # ------------------------------------------------------------------------------ validation
 
 
-def _check_inputs(image, K, points, T_init) -> None:
+def _check_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, T_init: np.ndarray
+                  ) -> None:
   if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 16:
     raise ValueError(f"image must be an H x W x 3 RGB array (H, W >= 16), got shape {image.shape}")
   if image.dtype != np.uint8:
@@ -167,7 +173,7 @@ def chamfer_map(strength: np.ndarray, valid: np.ndarray, fraction: float, tau: f
   if not edges.any():
     return np.ones(strength.shape, np.float32)
   f = np.minimum(ndimage.distance_transform_edt(~edges) / tau, 1.0)
-  return ndimage.gaussian_filter(f, smoothing).astype(np.float32) if smoothing > 0 else f
+  return (ndimage.gaussian_filter(f, smoothing) if smoothing > 0 else f).astype(np.float32)
 
 
 def canvas_hw(image_hw: tuple[int, int], multiple: int) -> tuple[int, int]:
@@ -212,10 +218,11 @@ def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: 
   """Range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none.
 
   Rays are unit directions from the scan origin and neighbours their k nearest within
-  `max_angle_deg`. A jump to neighbour j counts only if the neighbour most opposite to j (in
-  ray space) is not nearer by `max_ramp` x jump or more: occluding contours and thin objects
-  (farther on both sides) pass, surfaces seen at grazing angles (range growing steadily
-  across the rays, e.g. distant ground) do not.
+  `max_angle_deg`. A jump to neighbour j counts only if j is adjacent (no nearer neighbour
+  within ~25 degrees of its direction, so a contour is one point wide) and the neighbour most
+  opposite to j is not nearer by `max_ramp` x jump or more: occluding contours and thin
+  objects (farther on both sides) pass, surfaces seen at grazing angles (range growing
+  steadily across the rays, e.g. distant ground) do not.
   """
   n = len(points)
   rng = np.linalg.norm(points, axis=1)
@@ -227,15 +234,18 @@ def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: 
   missing = idx == n
   idx = np.where(missing, np.arange(n)[:, None], idx)
   offset = rays[idx] - rays[:, None]  # [N, k, 3]
-  offset /= np.maximum(np.linalg.norm(offset, axis=-1, keepdims=True), 1e-12)
+  dist = np.linalg.norm(offset, axis=-1)
+  offset /= np.maximum(dist, 1e-12)[..., None]
   cos = np.einsum("nid,njd->nij", offset, offset)
   cos = np.where(missing[:, None, :] | missing[:, :, None], 1.0, cos)
   opposite = np.argmin(cos, -1)  # [N, k]
   has_opposite = np.take_along_axis(cos, opposite[..., None], -1)[..., 0] < -0.5
+  # A neighbour behind a nearer one in about the same direction is not adjacent to the point.
+  shadowed = np.any((cos > 0.9) & (dist[:, None, :] < dist[:, :, None]) & ~missing[:, None, :], -1)
   r_nb = rng[idx]
   jump = r_nb - rng[:, None]
   nearer = rng[:, None] - np.take_along_axis(r_nb, opposite, -1)
-  ok = ~missing & has_opposite & (nearer < max_ramp * jump)
+  ok = ~missing & ~shadowed & has_opposite & (nearer < max_ramp * jump)
   return np.maximum(np.where(ok, jump, 0.0).max(1, initial=0.0), 0.0)
 
 
@@ -336,24 +346,10 @@ def _padded(points: np.ndarray, weights: np.ndarray, n: int) -> tuple[np.ndarray
   return P, w
 
 
-def register_classical(image: np.ndarray, K: np.ndarray, points: np.ndarray,
-                       T_init: np.ndarray, config: ClassicalConfig = ClassicalConfig()
-                       ) -> ClassicalResult:
-  """Refine T_cam_scan [4, 4] from a nearby T_init by aligning scan depth edges to image edges.
-
-  image uint8 [H, W, 3] RGB; K [3, 3] at that resolution; points [N, 3] in the scan frame (its
-  origin is the sensor, from which ranges are measured); T_init [4, 4] maps scan points into
-  the camera. Raises ValueError naming a bad input. Never returns NaN: on failure
-  T_cam_scan = T_init and failed = True.
-  """
-  image, K, points, T_init = (np.asarray(x) for x in (image, K, points, T_init))
-  _check_inputs(image, K, points, T_init)
-  K, T_init, points = (np.asarray(x, np.float64) for x in (K, T_init, points))
-  feats, pix_w, canvas = image_feature_maps(image, config)
-  sel, w, jump = edge_points(points, T_init, K, image.shape[:2], config)
-  if len(sel) < config.min_edge_points:
-    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
-    return ClassicalResult(T_init, stages, True, float("nan"), feats, sel, w, jump)
+def _solve(T_init: np.ndarray, sel: np.ndarray, w: np.ndarray, K: np.ndarray,
+           feats: list[np.ndarray], pix_w: list[np.ndarray], canvas: tuple[int, int],
+           config: ClassicalConfig) -> tuple[np.ndarray, float] | None:
+  """All starts through the batched engine: (T_stages [S, 4, 4], cost) of the best, or None."""
   P, w_pad = _padded(sel, w, config.max_points)
   zeros = jnp.zeros((config.max_points, 1), jnp.float32)
   levels = [PyramidLevel(zeros, jnp.asarray(w_pad), jnp.asarray(f), jnp.asarray(pw))
@@ -362,11 +358,35 @@ def register_classical(image: np.ndarray, K: np.ndarray, points: np.ndarray,
                      for o in start_rotations(config.start_spacing_deg, config.start_steps)])
   out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
                                 jnp.asarray(K, jnp.float32))
-  T_all, failed_all, cost = (np.asarray(x) for x in out)
-  ok = ~failed_all & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3))
+  T_all, failed, cost = (np.asarray(x) for x in out)
+  ok = ~failed & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3))
   if not ok.any():
-    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
-    return ClassicalResult(T_init, stages, True, float("nan"), feats, sel, w, jump)
+    return None
   best = int(np.argmin(np.where(ok, cost, np.inf)))
-  T_stages = T_all[best].astype(np.float64)
-  return ClassicalResult(T_stages[-1], T_stages, False, float(cost[best]), feats, sel, w, jump)
+  return T_all[best].astype(np.float64), float(cost[best])
+
+
+def register_classical(image: np.ndarray, K: np.ndarray, points: np.ndarray,
+                       T_init: np.ndarray, config: ClassicalConfig = ClassicalConfig()
+                       ) -> ClassicalResult:
+  """Refine T_cam_scan [4, 4] from a nearby T_init by aligning scan depth edges to image edges.
+
+  image uint8 [H, W, 3] RGB; K [3, 3] at that resolution; points [N, 3] in the scan frame (its
+  origin is the sensor, from which ranges are measured); T_init [4, 4] maps scan points into
+  the camera. Raises ValueError naming a bad input. Never returns NaN: on failure (too few
+  edge points, or every start hit a solver failure) T_cam_scan = T_init, failed = True and
+  cost = inf.
+  """
+  image, K, points, T_init = (np.asarray(x) for x in (image, K, points, T_init))
+  _check_inputs(image, K, points, T_init)
+  K, T_init, points = (np.asarray(x, np.float64) for x in (K, T_init, points))
+  feats, pix_w, canvas = image_feature_maps(image, config)
+  sel, w, jump = edge_points(points, T_init, K, image.shape[:2], config)
+  solved = None
+  if len(sel) >= config.min_edge_points:
+    solved = _solve(T_init, sel, w, K, feats, pix_w, canvas, config)
+  if solved is None:
+    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
+    return ClassicalResult(T_init.copy(), stages, True, float("inf"), feats, sel, w, jump)
+  T_stages, cost = solved
+  return ClassicalResult(T_stages[-1], T_stages, False, cost, feats, sel, w, jump)

@@ -1,0 +1,104 @@
+r"""Classical-mode calibration refinement on the three shared real KITTI frames; prints JSON.
+
+  python benchmarks/classical_kitti.py [--trials 10] [--seed 0]
+
+Per frame, `--trials` perturbations of the true T_cam_scan (P2 camera, calib file): rotation
+U(1, 2) deg about a random axis, translation U(10, 20) cm along a random direction (camera
+frame, left-multiplied), each refined by `align.classical.register_classical` with the default
+config. Per trial: initial and final rotation (geodesic, deg) and translation (m) error and
+the median image displacement (px) of the scan points seen at the truth. Summary: fraction of
+trials whose rotation / translation / both errors fell, medians, failures, and wall seconds
+per refinement (host features + device solve; the first call, which compiles, apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "realdata",
+                     "kitti_object")
+
+
+def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+  """(rotation error deg, translation error m) of two T_cam_scan."""
+  dR = T[:3, :3] @ T_true[:3, :3].T
+  sin2 = np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+  angle = np.arctan2(sin2, np.trace(dR) - 1.0)  # 2 sin / 2 cos of the angle
+  return float(np.degrees(angle)), float(np.linalg.norm(T[:3, 3] - T_true[:3, 3]))
+
+
+def displacement_px(T: np.ndarray, T_true: np.ndarray, K: np.ndarray, points: np.ndarray) -> float:
+  """Median pixel distance between projections under T and under T_true (points [N, 3])."""
+  def project(T_):
+    cam = points @ T_[:3, :3].T + T_[:3, 3]
+    return (cam[:, :2] / cam[:, 2:]) * np.diag(K)[:2] + K[:2, 2]
+  return float(np.median(np.linalg.norm(project(T) - project(T_true), axis=1)))
+
+
+def run(trials: int, seed: int) -> dict:
+  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.data import kitti
+  source = kitti.KittiObject(KITTI)
+  config = classical.ClassicalConfig()
+  rows, compile_s = [], None
+  for f in range(len(source)):
+    sample = source[f]
+    image, K, T_true = sample.images[0], sample.intrinsics[0].astype(np.float64), sample.T_cam0_scan
+    T_true = T_true.astype(np.float64)
+    seen = classical.in_view(sample.points, T_true, K, sample.image_hw)
+    seen_points = sample.points[seen].astype(np.float64)
+    rng = np.random.default_rng(seed + 1000 * f)
+    for t in range(trials):
+      T_init = classical.perturbation(rng) @ T_true
+      start = time.perf_counter()
+      result = classical.register_classical(image, K, sample.points, T_init, config)
+      seconds = time.perf_counter() - start
+      if compile_s is None:
+        compile_s, seconds = seconds, None
+      r0, t0 = pose_errors(T_init, T_true)
+      r1, t1 = pose_errors(result.T_cam_scan, T_true)
+      rows.append({"frame": sample.frames[0], "trial": t, "rot_deg": [r0, r1], "trans_m": [t0, t1],
+                   "disp_px": [displacement_px(T_init, T_true, K, seen_points),
+                               displacement_px(result.T_cam_scan, T_true, K, seen_points)],
+                   "failed": result.failed, "edge_points": len(result.points), "seconds": seconds})
+  return {"config": repr(config), "trials": rows, "summary": summarize(rows),
+          "per_frame": {fr: summarize([r for r in rows if r["frame"] == fr])
+                        for fr in sorted({r["frame"] for r in rows})},
+          "first_call_s_with_compile": compile_s}
+
+
+def summarize(rows: list[dict]) -> dict:
+  a = lambda key, i: np.array([r[key][i] for r in rows])
+  rot_down, trans_down = a("rot_deg", 1) < a("rot_deg", 0), a("trans_m", 1) < a("trans_m", 0)
+  seconds = [r["seconds"] for r in rows if r["seconds"] is not None]
+  med = lambda key: [round(float(np.median(a(key, 0))), 4), round(float(np.median(a(key, 1))), 4)]
+  return {"n": len(rows), "rot_improved": float(rot_down.mean()),
+          "trans_improved": float(trans_down.mean()),
+          "both_improved": float((rot_down & trans_down).mean()),
+          "disp_improved": float((a("disp_px", 1) < a("disp_px", 0)).mean()),
+          "median_rot_deg_initial_final": med("rot_deg"),
+          "median_trans_m_initial_final": med("trans_m"),
+          "median_disp_px_initial_final": med("disp_px"),
+          "failed": int(sum(r["failed"] for r in rows)),
+          "median_s_per_refinement": float(np.median(seconds)) if seconds else None}
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--trials", type=int, default=10, help="perturbations per frame")
+  parser.add_argument("--seed", type=int, default=0)
+  args = parser.parse_args()
+  out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
+         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
+  out.update(run(args.trials, args.seed))
+  print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+  main()

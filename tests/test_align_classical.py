@@ -1,0 +1,206 @@
+"""Classical mode (hand-crafted edge features driving the GN engine): feature sanity on a step
+edge and on depth jumps, a rendered scene, bad input, and refinement on the real KITTI frames."""
+
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align import classical
+from drs_vpt_jax.data import kitti
+
+REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
+
+
+def _errors(T, T_true):
+  """(rotation error deg, translation error m)."""
+  rot, trans = geo.pose_error(jnp.asarray(T, jnp.float32), jnp.asarray(T_true, jnp.float32))
+  return float(np.degrees(rot)), float(trans)
+
+
+# ------------------------------------------------------------------------------ features
+
+
+def test_chamfer_map_is_zero_on_a_step_edge_and_grows_linearly_to_one():
+  image = np.full((64, 96, 3), 40, np.uint8)
+  image[:, 48:] = 200  # vertical step between columns 47 and 48
+  strength = classical.edge_strength(classical.grayscale(image), 1.0)
+  assert set(np.argmax(strength, 1)) <= {47, 48}
+  config = classical.ClassicalConfig(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,),
+                                     tau=(4.0,), dt_smoothing=0.0, stages=((0, "rot"),))
+  (f,), (w,), canvas = classical.image_feature_maps(image, config)
+  assert canvas == (64, 96) and f.shape == (64, 96, 1) and np.all(w == 1)
+  row = f[32, :, 0]
+  c = int(np.argmin(row))  # the thinned edge: one of the two columns of the step
+  assert c in (47, 48) and row[c] == 0
+  np.testing.assert_allclose(row[c - 4:c], [1.0, 0.75, 0.5, 0.25])  # DT / tau, exact
+  np.testing.assert_allclose(row[c + 1:c + 5], [0.25, 0.5, 0.75, 1.0])
+  assert np.all(row[:c - 4] == 1) and np.all(row[c + 5:] == 1)  # truncated beyond tau
+  smooth = classical.chamfer_map(strength, np.ones(strength.shape, bool), 0.02, 4.0, 0.7)[32]
+  assert np.argmin(smooth) == c and np.all(np.diff(smooth[c - 5:c + 1]) < 0)
+
+
+def _ray_grid(az_deg, el_deg):
+  """Unit rays [N, 3] (z forward, y down) on an azimuth x elevation grid, and the grid shape."""
+  az, el = np.meshgrid(np.deg2rad(az_deg), np.deg2rad(el_deg), indexing="ij")
+  rays = np.stack([np.sin(az) * np.cos(el), -np.sin(el), np.cos(az) * np.cos(el)], -1)
+  return rays.reshape(-1, 3), az.shape
+
+
+def test_depth_discontinuity_marks_the_near_side_of_a_jump_only():
+  az, el = np.arange(-20, 20.01, 0.2), np.arange(-8, 8.01, 0.4)
+  rays, shape = _ray_grid(az, el)
+  box = (np.abs(np.rad2deg(np.arctan2(rays[:, 0], rays[:, 2]))) < 5.05) & (np.abs(
+      np.rad2deg(np.arcsin(-rays[:, 1]))) < 4.05)
+  depth = np.where(box, 10.0, 20.0)  # a box face at z = 10 m before a wall at z = 20 m
+  points = rays * (depth / rays[:, 2])[:, None]
+  jump = classical.depth_discontinuity(points).reshape(shape)
+  box = box.reshape(shape)
+  inner = box & np.roll(box, 1, 0) & np.roll(box, -1, 0) & np.roll(box, 1, 1) & np.roll(box, -1, 1)
+  rim = box & ~inner
+  assert np.all(jump[rim] > 9.9)  # the near side of the contour: 10 m in front of the wall
+  # One point wide: the next ones in have a nearer neighbour in between. On the planes (box
+  # face, wall) only centimetres of range change between neighbouring rays.
+  assert np.all(jump[inner] < 0.05) and np.all(jump[~box] < 0.05)
+
+
+def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
+  rays, _ = _ray_grid(np.arange(-40, 40.01, 0.2), np.arange(-24, -1.9, 0.4))
+  points = rays * (1.7 / -rays[:, 1:2])  # flat ground 1.7 m below the sensor (y down)
+  near = np.linalg.norm(points, axis=1) < 50
+  jump = classical.depth_discontinuity(points[near])
+  unfiltered = classical.depth_discontinuity(points[near], max_ramp=1e9)
+  relative = lambda j: np.mean(j > np.maximum(0.5, 0.1 * np.linalg.norm(points[near], axis=1)))
+  assert relative(unfiltered) > 0.05  # ring-to-ring range steps look like jumps ...
+  assert relative(jump) == 0.0  # ... but the opposite ring is nearer by as much: a slope
+
+
+# -------------------------------------------------------------------- a rendered scene
+
+# Fronto-parallel rectangles (x0, x1, y0, y1, z) in the scan frame (z forward); a far wall.
+_PATCHES = np.array([[-3.0, -1.2, -2.5, 1.5, 7.0], [-0.5, 1.0, -1.0, 1.6, 9.0],
+                     [1.8, 3.5, -3.0, 1.6, 11.0], [-1.5, 2.5, -4.0, -2.8, 13.0],
+                     [-60, 60, -60, 60, 25.0]])
+_SHADES = np.array([210, 150, 240, 110, 40], np.uint8)
+
+
+def _cast(origin, rays):
+  """Nearest patch hit along rays [N, 3] from origin [3]: (distance t [N], patch id [N])."""
+  t = (_PATCHES[:, 4] - origin[2])[None] / rays[:, 2:3]  # [N, P]
+  x, y = origin[0] + t * rays[:, 0:1], origin[1] + t * rays[:, 1:2]
+  hit = ((x >= _PATCHES[:, 0]) & (x <= _PATCHES[:, 1]) & (y >= _PATCHES[:, 2])
+         & (y <= _PATCHES[:, 3]) & (t > 0))
+  t = np.where(hit, t, np.inf)
+  return t.min(1), t.argmin(1)
+
+
+def _rendered_scene():
+  K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+  T = np.eye(4)  # T_cam_scan
+  T[:3, :3] = np.asarray(geo.so3_exp(jnp.deg2rad(jnp.array([1.0, -2.0, 0.5]))), np.float64)
+  T[:3, 3] = [0.1, -0.15, 0.3]
+  v, u = np.mgrid[0:240, 0:320]
+  d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+  d_scan = d_cam.reshape(-1, 3) @ T[:3, :3]  # R^T d
+  _, ids = _cast(-T[:3, :3].T @ T[:3, 3], d_scan)
+  image = np.repeat(_SHADES[ids].reshape(240, 320, 1), 3, -1)
+  rays, _ = _ray_grid(np.arange(-35, 35, 0.15), np.arange(-20, 12, 0.4))
+  t, _ = _cast(np.zeros(3), rays)
+  return image, K, rays * t[:, None], T
+
+
+def test_rendered_scene_refinement_recovers_rotation():
+  image, K, points, T_true = _rendered_scene()
+  rng = np.random.default_rng(0)
+  for _ in range(2):
+    T_init = classical.perturbation(rng, (1.5, 2.0), (0.05, 0.1)) @ T_true
+    result = classical.register_classical(image, K, points, T_init)
+    assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
+    (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan, T_true)
+    # Measured 1.80 -> 0.42 and 1.86 -> 0.36 deg (0.13 deg with no translation error: the
+    # scan's 0.15 x 0.4 deg ray spacing); translation 8.6 -> 6.6 and 5.6 -> 4.8 cm.
+    assert r1 < 0.3 * r0, (r0, r1)
+    assert t1 < t0 + 0.02, (t0, t1)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_bad_inputs_raise_value_errors_naming_the_input():
+  image, K, points, T = _rendered_scene()
+  call = lambda **kw: classical.register_classical(**({"image": image, "K": K, "points": points,
+                                                       "T_init": T} | kw))
+  for kw, name in [({"points": np.zeros((0, 3))}, "points"),
+                   ({"points": np.r_[points[:5], [[np.nan, 0, 1]]]}, "points"),
+                   ({"points": points[:, :2]}, "points"),
+                   ({"K": np.eye(3) * [0, 1, 1]}, "K"), ({"K": np.full((3, 3), np.nan)}, "K"),
+                   ({"image": image[..., 0]}, "image"),
+                   ({"image": image.astype(np.float32)}, "image"),
+                   ({"T_init": np.diag([2.0, 1, 1, 1])}, "T_init")]:
+    with pytest.raises(ValueError, match=name):
+      call(**kw)
+
+
+def test_scan_without_depth_edges_fails_cleanly():
+  image, K, _, T = _rendered_scene()
+  rays, _ = _ray_grid(np.arange(-30, 30, 0.2), np.arange(-10, 10, 0.4))
+  wall = rays * (20.0 / rays[:, 2:3])  # one plane: no discontinuity anywhere
+  result = classical.register_classical(image, K, wall, T)
+  assert result.failed and np.array_equal(result.T_cam_scan, T)
+  # Oblique rays see the plane's range change by centimetres, far below min_jump = 0.5 m.
+  assert np.all(result.discontinuity < 0.1) and len(result.points) == 0
+
+
+def test_blank_image_fails_cleanly():
+  image, K, points, T = _rendered_scene()
+  result = classical.register_classical(np.full_like(image, 90), K, points, T)
+  assert result.failed and np.array_equal(result.T_cam_scan, T)  # no edges: singular system
+  assert np.all(np.isfinite(result.T_stages))
+
+
+# ------------------------------------------------------------------------ real KITTI frames
+
+TRIALS_PER_FRAME = 4
+
+
+@pytest.fixture(scope="module")
+def kitti_trials():
+  """(initial, final) (rotation deg, translation m) errors for 4 seeded perturbations per frame
+  (1-2 deg about a random axis, 10-20 cm along a random direction) of the true T_cam_scan."""
+  if not os.path.isdir(REAL):
+    pytest.skip(f"real KITTI frames not found at {REAL}")
+  source = kitti.KittiObject(REAL)
+  rows = []
+  for f in range(len(source)):
+    s = source[f]
+    T_true = s.T_cam0_scan.astype(np.float64)
+    rng = np.random.default_rng(10 + f)
+    for _ in range(TRIALS_PER_FRAME):
+      T_init = classical.perturbation(rng) @ T_true
+      result = classical.register_classical(s.images[0], s.intrinsics[0], s.points, T_init)
+      assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
+      rows.append(_errors(T_init, T_true) + _errors(result.T_cam_scan, T_true))
+  return np.array(rows)  # [trials, (rot0, trans0, rot1, trans1)]
+
+
+def test_kitti_refinement_reduces_rotation_error_in_most_trials(kitti_trials):
+  rot0, trans0, rot1, trans1 = kitti_trials.T
+  assert len(rot0) == 3 * TRIALS_PER_FRAME
+  assert 1.0 <= rot0.min() and rot0.max() <= 2.0 + 1e-4
+  # Measured: 12 / 12 trials here, 28 / 30 in benchmarks/classical_kitti.py (the misses are on
+  # 000001, a highway whose contours mostly converge on the vanishing point, so roll is weakly
+  # held); >= 75 % (9 / 12) leaves room for other BLAS / JAX versions.
+  assert np.mean(rot1 < rot0) >= 0.75, np.c_[rot0, rot1]
+  # Median 1.51 -> 0.69 deg measured (ratio 0.45). Much of what remains is the translation
+  # error, which one frame barely constrains, absorbed as rotation (15 cm at ~12 m ~ 0.7 deg).
+  assert np.median(rot1) < 0.6 * np.median(rot0), (np.median(rot0), np.median(rot1))
+
+
+def test_kitti_refinement_does_not_degrade_translation(kitti_trials):
+  _, trans0, _, trans1 = kitti_trials.T
+  # One frame observes translation weakly (measured median 0.153 -> 0.146 m here, 0.148 ->
+  # 0.146 m over 30 benchmark trials): it must not get worse by more than 1 cm at the median.
+  assert np.median(trans1) < np.median(trans0) + 0.01, (np.median(trans0), np.median(trans1))
+  assert np.max(trans1) < 0.3  # measured 0.21: t_z is held, x and y stay near the guess
