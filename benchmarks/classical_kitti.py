@@ -26,11 +26,10 @@ KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "sh
 
 
 def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-  """(rotation error deg, translation error m) of two T_cam_scan."""
-  dR = T[:3, :3] @ T_true[:3, :3].T
-  sin2 = np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
-  angle = np.arctan2(sin2, np.trace(dR) - 1.0)  # 2 sin / 2 cos of the angle
-  return float(np.degrees(angle)), float(np.linalg.norm(T[:3, 3] - T_true[:3, 3]))
+  """(rotation error deg, translation error m) of two T_cam_scan (evaluation.metrics)."""
+  from drs_vpt_jax.evaluation.metrics import pose_errors as errors
+  e = errors(T[None], T_true[None])
+  return float(e["rot_deg"][0]), float(e["trans_m"][0])
 
 
 def displacement_px(T: np.ndarray, T_true: np.ndarray, K: np.ndarray, points: np.ndarray) -> float:

@@ -1,4 +1,4 @@
-r"""Full-size DRS-VPT on one accelerator: forward and train-step time, peak memory, MFU.
+r"""Full-size DRS-VPT on one accelerator: forward, train step and `Registrar` latency, memory, MFU.
 
   python benchmarks/device_model.py [--reps 5] [--points 50000] [--peak-tflops 989]
 
@@ -6,10 +6,12 @@ The `full` preset computing in bf16 (float32 params, norms, heads and alignment)
 4 views at 392 x 518 and benchmarks/ptv3.py's room scan with about --points level-0 voxels.
 Attention uses cuDNN's fused kernel when it accepts the inputs, else XLA's (printed).
   - forward: the whole model with the 3 x 5 alignment;
-  - train step: value_and_grad of a stand-in loss touching every output family (the paper's
-    loss lives in drs_vpt_jax/losses.py once written) plus AdamW, DINOv2 frozen;
-  - MFU: FLOPs of the forward without alignment (XLA cost analysis of the loop-free program)
-    x 1 or x 3 (forward + backward), over the median time and the chip's dense bf16 peak.
+  - train step: train.make_train_step (the paper's loss through the unrolled alignment, AdamW
+    by parameter group, DINOv2 frozen, NaN guard) on a 1-device mesh;
+  - registrar: `Registrar.register` end to end (host preparation at the point bucket, device,
+    copies back), skipped if the time left is short;
+  - MFU: the loop-free FLOPs (XLA cost analysis) of the forward without alignment and of the
+    train step's forward + backward, over the median times and the chip's dense bf16 peak.
 Prints JSON; benchmarks/device_model.sh runs it with a time limit.
 """
 
@@ -37,12 +39,14 @@ def main():
 
   import jax
   import jax.numpy as jnp
-  import optax
 
+  from drs_vpt_jax import losses, train
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
-  from drs_vpt_jax.optim import with_frozen
+  from drs_vpt_jax.optim import OptimConfig, make_optimizer
+  from drs_vpt_jax.registrar import Registrar
 
+  started = time.perf_counter()
   base = drs_vpt.preset(args.preset).with_compute_dtype(jnp.bfloat16)
   points, grid = room(args.points)
   scan = jax.tree.map(jnp.asarray, prepare_batch(
@@ -50,6 +54,11 @@ def main():
       normals=np.tile([0.0, 0.0, 1.0], (len(points), 1))))
   images, K, _ = drs_vpt.example_inputs(base, batch=1, views=4, image_hw=(392, 518))
   params = drs_vpt.init_params(base, jax.random.key(0))
+  rng = np.random.default_rng(0)
+  batch = {"images": jnp.asarray(rng.integers(0, 255, images.shape), jnp.uint8), "intrinsics": K,
+           "depth": jnp.full(images.shape[:4], 5.0), "has_depth": jnp.ones(1, bool),
+           "T_cam0_cami": jnp.broadcast_to(jnp.eye(4), (1, 4, 4, 4)),
+           "T_cam0_scan": jnp.eye(4)[None], "is_metric": jnp.ones(1, bool), "scan": scan}
 
   def flops(config):
     cfg = drs_vpt.for_cost_analysis(config)
@@ -60,32 +69,33 @@ def main():
   def run(config):
     model = drs_vpt.DRSVPT(config)
     forward = jax.jit(lambda p: model.apply(p, images, K, scan).T_cam0_scan)
-
-    def loss(p):
-      out = model.apply(p, images, K, scan)
-      return (jnp.mean(out.views.world_points**2) + jnp.mean(jnp.log(out.views.confidence))
-              + jnp.mean(out.scan.points_tilde**2) + jnp.mean(out.T_cam0_scan**2))
-
-    tx = with_frozen(optax.adamw(1e-4, b1=0.9, b2=0.95, weight_decay=0.05), params,
-                     [r"^params/encoder/"])
-    opt = tx.init(params)
-
-    @jax.jit
-    def step(p, o):
-      value, grads = jax.value_and_grad(loss)(p)
-      updates, o = tx.update(grads, o, p)
-      return optax.apply_updates(p, updates), o, value
-
+    tx, schedules = make_optimizer(OptimConfig(frozen=(r"^encoder/",)), params["params"])
+    state = {"step": jnp.zeros((), jnp.int32), "params": params["params"],
+             "opt_state": tx.init(params["params"]), "rng": jax.random.key_data(jax.random.key(1))}
+    step = jax.jit(train.make_train_step(model, tx, schedules["default"], losses.LossConfig()))
     out = {}
     start = time.perf_counter()
     jax.block_until_ready(forward(params))
     out["forward_compile_s"] = time.perf_counter() - start
     out["forward_ms"] = median_ms(lambda: jax.block_until_ready(forward(params)), args.reps)
     start = time.perf_counter()
-    jax.block_until_ready(step(params, opt))
+    jax.block_until_ready(step(state, batch))
     out["train_step_compile_s"] = time.perf_counter() - start
-    out["train_step_ms"] = median_ms(lambda: jax.block_until_ready(step(params, opt)), args.reps)
+    out["train_step_ms"] = median_ms(lambda: jax.block_until_ready(step(state, batch)), args.reps)
+    out["train_step_gflops"] = train.step_flops(config, state, batch, losses.LossConfig()) / 1e9
     return out
+
+  def registrar(config):
+    reg = Registrar(config, params["params"], grid_size=grid, max_points=4 * args.points)
+    frames = np.asarray(batch["images"][0])
+    start = time.perf_counter()
+    reg.register(frames, np.asarray(K[0]), points)
+    out = {"registrar_compile_s": time.perf_counter() - start,
+           "registrar_host_ms": median_ms(lambda: reg.prepare(frames, np.asarray(K[0]), points),
+                                          args.reps),
+           "registrar_ms": median_ms(lambda: reg.register(frames, np.asarray(K[0]), points),
+                                     args.reps)}
+    return out | {"registrar_bucket": reg.prepare(frames, np.asarray(K[0]), points).bucket}
 
   result = {"benchmark": "device_model", "date": time.strftime("%Y-%m-%d"),
             "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
@@ -99,6 +109,8 @@ def main():
       break
     except Exception as e:  # noqa: BLE001 (cuDNN refuses some shapes/masks: fall back)
       result[f"attention_{impl}_error"] = f"{type(e).__name__}: {str(e)[:300]}"
+  if "forward_ms" in result and time.perf_counter() - started < 300:
+    result |= registrar(config)
   stats = jax.devices()[0].memory_stats() or {}
   result["peak_memory_gib"] = stats.get("peak_bytes_in_use", 0) / 2**30
   f = flops(base)
@@ -106,7 +118,8 @@ def main():
   if "forward_ms" in result:
     peak = args.peak_tflops * 1e12
     result["mfu_forward"] = f / (result["forward_ms"] / 1e3) / peak
-    result["mfu_train_step"] = 3 * f / (result["train_step_ms"] / 1e3) / peak
+    result["mfu_train_step"] = result["train_step_gflops"] * 1e9 / (
+        result["train_step_ms"] / 1e3) / peak
   print(json.dumps(result, indent=1))
 
 

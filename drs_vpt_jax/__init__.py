@@ -1,3 +1,14 @@
-"""drs_vpt_jax: DRS-VPT (image-to-scan registration) in JAX/Flax."""
+"""drs_vpt_jax: DRS-VPT (image-to-scan registration) in JAX/Flax.
+
+`drs_vpt_jax.Registrar` (registrar.py) is the inference API; it is imported on first use so
+that `import drs_vpt_jax` stays light.
+"""
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+  if name == "Registrar":
+    from drs_vpt_jax.registrar import Registrar  # noqa: PLC0415
+    return Registrar
+  raise AttributeError(f"module 'drs_vpt_jax' has no attribute {name!r}")

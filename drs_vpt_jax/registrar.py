@@ -33,7 +33,7 @@ from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, check_points, worst_case_caps
 from drs_vpt_jax.models.vit import normalize
 
-POINT_BUCKETS = (4096, 12288, 24576, 49152)  # voxels at stage 0, multiples of Sonata's patch
+POINT_BUCKETS = tuple(1024 * m for m in (2, 4, 8, 16, 32, 64))  # level-0 voxels; <= 2x padding
 
 
 class Registration(NamedTuple):

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import drs_vpt_jax
 from drs_vpt_jax.models.vit import normalize
 from drs_vpt_jax.registrar import Registrar
 
@@ -73,3 +74,7 @@ def test_bad_input_is_named(registrar, images, intrinsics, scan, message):
 def test_missing_checkpoint(tmp_path):
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     Registrar.from_checkpoint(str(tmp_path / "nowhere"))
+
+
+def test_package_exports_the_registrar():
+  assert drs_vpt_jax.Registrar is Registrar
