@@ -166,12 +166,12 @@ def step_flops(model_config, state, batch, loss_config) -> float:
   """FLOPs of forward + backward, from XLA's cost analysis of the loop-free program."""
   model = drs_vpt.DRSVPT(drs_vpt.for_cost_analysis(model_config))
 
-  def loss_fn(params):
+  def loss_fn(params, batch):  # the batch is an argument: a global array cannot be closed over
     out = model.apply({"params": params}, normalize(batch["images"]), batch["intrinsics"],
                       batch["scan"])
     return losses.total_loss(out, batch, loss_config)[0]
 
-  cost = jax.jit(jax.grad(loss_fn)).lower(state["params"]).cost_analysis()
+  cost = jax.jit(jax.grad(loss_fn)).lower(state["params"], batch).cost_analysis()
   return float((cost[0] if isinstance(cost, list) else cost)["flops"])
 
 
