@@ -91,37 +91,28 @@ def main():
 
 
 def _full_flops() -> float:
-  """Forward + backward FLOPs of `full` at 4 views 392x518 + the 48k-voxel room, lowered only."""
+  """Forward + backward FLOPs of `full` at 4 views 392x518 + the 48k-voxel room, lowered only
+  (train.step_flops: the paper's loss, the loop-free program)."""
   import jax
   import jax.numpy as jnp
 
-  from drs_vpt_jax import losses
+  from drs_vpt_jax import losses, train
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
-  from drs_vpt_jax.models.vit import normalize
   from ptv3 import room  # benchmarks/ptv3.py
-  config = drs_vpt.for_cost_analysis(drs_vpt.preset("full"))
+  config = drs_vpt.preset("full")
   points, grid = room(50_000)
   scan = jax.tree.map(jnp.asarray, prepare_batch(
       [points], num_tokens=config.num_point_tokens, grid_size=grid,
       normals=np.tile([0.0, 0.0, 1.0], (len(points), 1))))
-  n = scan["valid_0"].shape[1]
   batch = {"images": jax.ShapeDtypeStruct((1, 4, 392, 518, 3), jnp.uint8),
            "intrinsics": jnp.broadcast_to(jnp.asarray([[300.0, 0, 259], [0, 300.0, 196],
                                                        [0, 0, 1]]), (1, 4, 3, 3)),
            "depth": jnp.ones((1, 4, 392, 518)), "has_depth": jnp.ones(1, bool),
            "T_cam0_cami": jnp.broadcast_to(jnp.eye(4), (1, 4, 4, 4)),
            "T_cam0_scan": jnp.eye(4)[None], "is_metric": jnp.ones(1, bool), "scan": scan}
-  del n
   params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
-  model = drs_vpt.DRSVPT(config)
-
-  def loss(p, images):
-    out = model.apply({"params": p}, normalize(images), batch["intrinsics"], scan)
-    return losses.total_loss(out, dict(batch, images=images))[0]
-
-  cost = jax.jit(jax.grad(loss)).lower(params, batch["images"]).cost_analysis()
-  return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+  return train.step_flops(config, {"params": params}, batch, losses.LossConfig())
 
 
 if __name__ == "__main__":

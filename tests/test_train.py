@@ -1,4 +1,5 @@
-"""Training: the NaN guard, sharded steps equal to one device, and exact resume after SIGKILL."""
+"""Training: exact resume after SIGKILL, corrupt checkpoints, sharded and 2-process steps equal
+to one device, the NaN guard."""
 
 import json
 import os
@@ -20,9 +21,11 @@ SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
 
 
 def _env(**extra):
+  # The training subprocesses test equalities, not speed: LLVM's cheaper codegen compiles their
+  # steps about 25 % faster (every run that is compared uses the same flags).
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
              JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=ROOT)
+             PYTHONPATH=ROOT, XLA_FLAGS="--xla_backend_optimization_level=0")
   return env | extra
 
 
@@ -102,15 +105,21 @@ def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
 
 SHARDED = textwrap.dedent("""
   import os, json, sys
-  os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+  os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=8"
   import jax, jax.numpy as jnp, numpy as np
   from jax.sharding import NamedSharding, PartitionSpec as P
   sys.path.insert(0, "tests")
   from small_train import small_setup
   from drs_vpt_jax import parallel
   _, _, batch, state, step = small_setup(batch_size=8)
+  one_step = jax.jit(step)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
-  s1, m1 = jax.jit(step)(*one)
+  s1, m1 = one_step(*one)
+  # The NaN guard, on the same compiled step: a poisoned batch must leave the state alone.
+  poisoned = dict(one[1], intrinsics=one[1]["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
+  s_nan, m_nan = one_step(one[0], poisoned)
+  unchanged = all(bool(jnp.array_equal(a, b)) for a, b in
+                  zip(jax.tree.leaves(s_nan["params"]), jax.tree.leaves(state["params"])))
   mesh = parallel.make_mesh(data=4, fsdp=2)
   rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
   shard = {"step": NamedSharding(mesh, P()), "rng": NamedSharding(mesh, P()),
@@ -122,11 +131,14 @@ SHARDED = textwrap.dedent("""
   diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(a)).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s8["params"])))
   print(json.dumps({"loss_1": float(m1["loss"]), "loss_8": float(m8["loss"]), "param_rel": diff,
-                    "sharded_params": int(sharded_params)}))
+                    "sharded_params": int(sharded_params), "ok": bool(m1["update_ok"]),
+                    "nan_ok": bool(m_nan["update_ok"]), "nan_grad": float(m_nan["grad_norm"]),
+                    "nan_unchanged": unchanged, "nan_step": int(s_nan["step"])}))
 """)
 
 
-def test_sharded_step_equals_one_device():
+def test_sharded_step_equals_one_device_and_nan_guard():
+  # One subprocess (one compile of each step) for both: 8 fake devices.
   run = subprocess.run([sys.executable, "-c", SHARDED], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=900)
   assert run.returncode == 0, run.stderr[-3000:]
@@ -135,28 +147,15 @@ def test_sharded_step_equals_one_device():
   # Sums over the batch and the FSDP gathers reorder float32 additions: 1e-5 relative.
   assert abs(r["loss_1"] - r["loss_8"]) <= 1e-5 * abs(r["loss_1"])
   assert r["param_rel"] < 1e-5
-
-
-def test_nan_batch_is_skipped():
-  import jax
-  import jax.numpy as jnp
-  from small_train import small_setup
-  _, _, batch, state, step = small_setup()
-  batch, step = jax.tree.map(jnp.asarray, batch), jax.jit(step)
-  poisoned = dict(batch, intrinsics=batch["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
-  new, metrics = step(state, poisoned)
-  assert not bool(metrics["update_ok"]) and not np.isfinite(float(metrics["grad_norm"]))
-  for x, y in zip(jax.tree.leaves(new["params"]), jax.tree.leaves(state["params"])):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  assert int(new["step"]) == 1
-  good, metrics = step(state, batch)
-  assert bool(metrics["update_ok"])
+  # The NaN guard on an injected NaN batch: the update is skipped, the state kept, the step counted.
+  assert r["ok"] and not r["nan_ok"] and not np.isfinite(r["nan_grad"])
+  assert r["nan_unchanged"] and r["nan_step"] == 1
 
 
 MULTIPROCESS = textwrap.dedent("""
   import os, json, sys
   if sys.argv[1] == "one":  # one process holding both devices
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=2"
   import jax, jax.numpy as jnp, numpy as np
   from jax.sharding import NamedSharding, PartitionSpec as P
   from drs_vpt_jax import parallel
