@@ -45,3 +45,9 @@ def _tiny_checkpoint(workdir: str) -> str:
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> str:
   return _tiny_checkpoint(str(tmp_path_factory.mktemp("tiny_checkpoint")))
+
+
+def pytest_collection_modifyitems(items):
+  """The training subprocess tests (minutes each) first, so that with `--dist worksteal` one
+  worker starts them while the other takes everything else."""
+  items.sort(key=lambda item: not item.nodeid.startswith("tests/test_train.py"))
