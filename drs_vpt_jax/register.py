@@ -29,8 +29,10 @@ import os
 import sys
 from typing import NamedTuple, Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
+from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample
@@ -144,12 +146,10 @@ def pose_record(result: Result, T_ref: np.ndarray | None) -> dict:
 
 
 def _project(T: np.ndarray, K: np.ndarray, points: np.ndarray, hw: tuple[int, int]):
-  p = points @ T[:3, :3].T + T[:3, 3]
-  z = p[:, 2]
-  uv = (p @ K.T)[:, :2] / np.maximum(z, 1e-6)[:, None]
-  valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= hw[1] - 1) & (uv[:, 1] >= 0) & (
-      uv[:, 1] <= hw[0] - 1)
-  return uv, z, valid
+  """(uv [N, 2], depth [N], in image [N]) of scan points under T (geometry.camera)."""
+  p = geo.transform(jnp.asarray(T, jnp.float32), jnp.asarray(points, jnp.float32))
+  uv, valid = geo.project(p, jnp.asarray(K, jnp.float32), hw)
+  return np.asarray(uv), np.asarray(p[:, 2]), np.asarray(valid)
 
 
 def _upscaled(result: Result, min_width: int) -> Result:

@@ -114,8 +114,9 @@ class Registrar:
     """The model of a training workdir (or its checkpoints/ folder), with the training
     config's preset, grid size and image size; params only (no optimizer state)."""
     from drs_vpt_jax.checkpoint import Checkpointer  # noqa: PLC0415
-    directory = workdir[:-len("/checkpoints")] if workdir.rstrip("/").endswith(
-        "checkpoints") else workdir
+    directory = os.path.normpath(workdir)
+    if os.path.basename(directory) == "checkpoints":
+      directory = os.path.dirname(directory)
     if not os.path.isdir(os.path.join(directory, "checkpoints")):
       raise FileNotFoundError(f"checkpoint: no checkpoints/ folder in {workdir}")
     ckpt = Checkpointer(directory, async_save=False)

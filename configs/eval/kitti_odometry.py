@@ -29,7 +29,8 @@ Differences from the baselines:
 """
 
 import ml_collections
-from ml_collections import config_dict
+
+from drs_vpt_jax.evaluation.protocols import benchmark_config
 
 SEQUENCES = ("09", "10")
 CAMERAS = (2, 3)
@@ -38,24 +39,11 @@ CAMERAS = (2, 3)
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
   if arg not in ("", "yaw_only"):
     raise ValueError(f"unknown variant {arg!r}; expected '' or 'yaw_only'")
-  c = ml_collections.ConfigDict()
-  c.name = "kitti_odometry" + (f"_{arg}" if arg else "")
-  c.root = "/data/kitti_odometry"  # ROOT/sequences/NN/...; --config.root=
-  c.checkpoint = config_dict.placeholder(str)
-  c.model = dict(preset="full", overrides={})
-  c.grid_size = config_dict.placeholder(float)  # None: the model's adaptive grid
-  c.batch_size = 1
-  c.max_samples = config_dict.placeholder(int)  # per source; None = all
-  c.table = "wide_baseline"
-  c.protocol = dict(
-      name=c.name, perturbation="wide_baseline",
-      max_translation=0.0 if arg == "yaw_only" else 10.0, max_yaw_deg=180.0,
-      point_budget=40_960, voxel=0.1, repeat_points=False,
-      image="protocol", crop_top=0, image_scale=0.5, image_hw=(160, 512),
-      model_long_side=518, patch=14,
-      translation="trans_m", thresholds=((2.0, 5.0), (5.0, 10.0)))
-  c.sources = {f"{seq}_P{cam}": dict(kind="kitti_odometry", root=c.get_ref("root"),
-                                     sequences=(seq,), cameras=(cam,))
-               for seq in SEQUENCES for cam in CAMERAS}
-  c.groups = {}  # no grouping: the pooled row is all pairs
-  return c
+  return benchmark_config(
+      "kitti_odometry" + (f"_{arg}" if arg else ""), "/data/kitti_odometry",  # ROOT/sequences/NN
+      "wide_baseline",
+      lambda root, _: {f"{seq}_P{cam}": dict(kind="kitti_odometry", root=root, sequences=(seq,),
+                                             cameras=(cam,))
+                       for seq in SEQUENCES for cam in CAMERAS},
+      max_translation=0.0 if arg == "yaw_only" else 10.0, point_budget=40_960, voxel=0.1,
+      image="protocol", image_scale=0.5, image_hw=(160, 512))

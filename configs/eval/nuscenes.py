@@ -23,30 +23,18 @@ Differences from the baselines:
 """
 
 import ml_collections
-from ml_collections import config_dict
+
+from drs_vpt_jax.evaluation.protocols import benchmark_config
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
   if arg not in ("", "yaw_only"):
     raise ValueError(f"unknown variant {arg!r}; expected '' or 'yaw_only'")
-  c = ml_collections.ConfigDict()
-  c.name = "nuscenes" + (f"_{arg}" if arg else "")
-  c.root = "/data/nuscenes"  # holds v1.0-test/, samples/, sweeps/; --config.root=
-  c.checkpoint = config_dict.placeholder(str)
-  c.model = dict(preset="full", overrides={})
-  c.grid_size = config_dict.placeholder(float)
-  c.batch_size = 1
-  c.max_samples = config_dict.placeholder(int)  # per source; None = all
-  c.table = "wide_baseline"
-  c.protocol = dict(
-      name=c.name, perturbation="wide_baseline",
-      max_translation=0.0 if arg == "yaw_only" else 10.0, max_yaw_deg=180.0,
-      point_budget=40_960, voxel=0.3, repeat_points=False,
-      image="protocol", crop_top=100, image_scale=0.2, image_hw=(160, 320),
-      model_long_side=518, patch=14,
-      translation="trans_m", thresholds=((2.0, 5.0), (5.0, 10.0)))
-  c.sources = {"test": dict(kind="nuscenes", root=c.get_ref("root"), version="v1.0-test",
-                            camera="CAM_FRONT", lidar="LIDAR_TOP", exclude_night=True,
-                            accumulate=3, skip=4, ego_box=(0.8, 2.7))}
-  c.groups = {}
-  return c
+  return benchmark_config(
+      "nuscenes" + (f"_{arg}" if arg else ""), "/data/nuscenes",  # v1.0-test/, samples/, sweeps/
+      "wide_baseline",
+      lambda root, _: {"test": dict(kind="nuscenes", root=root, version="v1.0-test",
+                                    camera="CAM_FRONT", lidar="LIDAR_TOP", exclude_night=True,
+                                    accumulate=3, skip=4, ego_box=(0.8, 2.7))},
+      max_translation=0.0 if arg == "yaw_only" else 10.0, point_budget=40_960, voxel=0.3,
+      image="protocol", crop_top=100, image_scale=0.2, image_hw=(160, 320))

@@ -21,7 +21,8 @@ values for an even n.
 """
 
 import ml_collections
-from ml_collections import config_dict
+
+from drs_vpt_jax.evaluation.protocols import benchmark_config
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 
@@ -31,23 +32,10 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
   unknown = sorted(set(scenes) - set(SCENES))
   if unknown:
     raise ValueError(f"unknown 7-Scenes scenes {unknown}; expected some of {SCENES}")
-  c = ml_collections.ConfigDict()
-  c.name = "sevenscenes"
-  c.root = "/data/7scenes"  # holds chess/, fire/, ...; --config.root=
-  c.cache_dir = config_dict.placeholder(str)  # fused maps; None: the readers' default
-  c.checkpoint = config_dict.placeholder(str)
-  c.model = dict(preset="full", overrides={})
-  c.grid_size = config_dict.placeholder(float)
-  c.batch_size = 1
-  c.max_samples = config_dict.placeholder(int)  # per scene; None = all queries
-  c.table = "relocalization"
-  c.protocol = dict(
-      name=c.name, perturbation="none", max_translation=0.0, max_yaw_deg=0.0,
-      point_budget=50_000, voxel=config_dict.placeholder(float), repeat_points=False,
-      image="model", crop_top=0, image_scale=1.0, image_hw=config_dict.placeholder(tuple),
-      model_long_side=518, patch=14,
-      translation="center_m", thresholds=((0.05, 5.0), (0.10, 5.0), (0.02, 2.0)))
-  c.sources = {s: dict(kind="sevenscenes", root=c.get_ref("root"), scene=s, split="test",
-                       cache_dir=c.get_ref("cache_dir")) for s in scenes}
-  c.groups = {}
-  return c
+  return benchmark_config(
+      "sevenscenes", "/data/7scenes", "relocalization",  # root holds chess/, fire/, ...
+      lambda root, cache: {s: dict(kind="sevenscenes", root=root, scene=s, split="test",
+                                   cache_dir=cache) for s in scenes},
+      perturbation="none", max_translation=0.0, max_yaw_deg=0.0, point_budget=50_000,
+      voxel=None, image="model", translation="center_m",
+      thresholds=((0.05, 5.0), (0.10, 5.0), (0.02, 2.0)))

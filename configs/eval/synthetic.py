@@ -13,7 +13,8 @@ No baseline reports this set.
 """
 
 import ml_collections
-from ml_collections import config_dict
+
+from drs_vpt_jax.evaluation.protocols import benchmark_config
 
 SCENES = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512, map_views=3,
               map_hw=(45, 60))
@@ -22,22 +23,12 @@ SCENES = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
   if arg:
     raise ValueError(f"unknown variant {arg!r}; the synthetic benchmark has none")
-  c = ml_collections.ConfigDict()
-  c.name = "synthetic"
-  c.root = config_dict.placeholder(str)  # unused: the scenes are rendered
-  c.checkpoint = config_dict.placeholder(str)
+  c = benchmark_config(
+      "synthetic", None, "wide_baseline",  # no root: the scenes are rendered
+      lambda *_: {"heldout": dict(kind="synthetic", scenes=SCENES, split="heldout", size=16)},
+      max_translation=1.0, max_yaw_deg=20.0, point_budget=1500, voxel=None, image="model",
+      model_long_side=154, thresholds=((0.1, 2.0), (0.25, 5.0), (2.0, 5.0)))
   c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
                                            "align": {"batch_mode": "vmap"}})
-  c.grid_size = 0.1
-  c.batch_size = 2
-  c.max_samples = config_dict.placeholder(int)
-  c.table = "wide_baseline"
-  c.protocol = dict(
-      name=c.name, perturbation="wide_baseline", max_translation=1.0, max_yaw_deg=20.0,
-      point_budget=1500, voxel=config_dict.placeholder(float), repeat_points=False,
-      image="model", crop_top=0, image_scale=1.0, image_hw=config_dict.placeholder(tuple),
-      model_long_side=154, patch=14,
-      translation="trans_m", thresholds=((0.1, 2.0), (0.25, 5.0), (2.0, 5.0)))
-  c.sources = {"heldout": dict(kind="synthetic", scenes=SCENES, split="heldout", size=16)}
-  c.groups = {}
+  c.grid_size, c.batch_size = 0.1, 2
   return c

@@ -19,7 +19,8 @@ scenes" is the mean over buildings, and "pooled" is all frames of all rooms. The
 """
 
 import ml_collections
-from ml_collections import config_dict
+
+from drs_vpt_jax.evaluation.protocols import benchmark_config
 
 BUILDINGS = {
     "apt1": ("kitchen", "living"),
@@ -34,24 +35,13 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
   unknown = sorted(set(buildings) - set(BUILDINGS))
   if unknown:
     raise ValueError(f"unknown 12-Scenes buildings {unknown}; expected some of {tuple(BUILDINGS)}")
-  c = ml_collections.ConfigDict()
-  c.name = "twelvescenes"
-  c.root = "/data/12scenes"  # holds apt1/kitchen/, ...; --config.root=
-  c.cache_dir = config_dict.placeholder(str)
-  c.checkpoint = config_dict.placeholder(str)
-  c.model = dict(preset="full", overrides={})
-  c.grid_size = config_dict.placeholder(float)
-  c.batch_size = 1
-  c.max_samples = config_dict.placeholder(int)  # per room; None = all queries
-  c.table = "relocalization"
-  c.protocol = dict(
-      name=c.name, perturbation="none", max_translation=0.0, max_yaw_deg=0.0,
-      point_budget=50_000, voxel=config_dict.placeholder(float), repeat_points=False,
-      image="model", crop_top=0, image_scale=1.0, image_hw=config_dict.placeholder(tuple),
-      model_long_side=518, patch=14,
-      translation="center_m", thresholds=((0.05, 5.0), (0.10, 5.0), (0.02, 2.0)))
-  c.sources = {f"{b}_{room}": dict(kind="twelvescenes", root=c.get_ref("root"), room=f"{b}/{room}",
-                                   split="test", cache_dir=c.get_ref("cache_dir"), mean_focal=False)
-               for b in buildings for room in BUILDINGS[b]}
-  c.groups = {b: tuple(f"{b}_{room}" for room in BUILDINGS[b]) for b in buildings}
-  return c
+  return benchmark_config(
+      "twelvescenes", "/data/12scenes", "relocalization",  # root holds apt1/kitchen/, ...
+      lambda root, cache: {f"{b}_{room}": dict(kind="twelvescenes", root=root,
+                                               room=f"{b}/{room}", split="test",
+                                               cache_dir=cache, mean_focal=False)
+                           for b in buildings for room in BUILDINGS[b]},
+      groups={b: tuple(f"{b}_{room}" for room in BUILDINGS[b]) for b in buildings},
+      perturbation="none", max_translation=0.0, max_yaw_deg=0.0, point_budget=50_000,
+      voxel=None, image="model", translation="center_m",
+      thresholds=((0.05, 5.0), (0.10, 5.0), (0.02, 2.0)))

@@ -248,3 +248,35 @@ def prepare_sample(protocol: Protocol, sample: Sample, index: int) -> Sample:
   if protocol.perturbation != "none":
     sample = transforms.move_scan(sample, scan_motion(protocol, sample.T_cam0_scan, index))
   return prepare_image(protocol, sample)
+
+
+_OPTIONAL = {"voxel": float, "image_hw": tuple}  # Protocol fields that may be None
+
+
+def benchmark_config(name: str, root: str | None, table: str, sources: dict,
+                     groups: dict | None = None, **protocol):
+  """The ConfigDict every configs/eval/*.py returns: name, root, cache_dir, checkpoint, model,
+  grid size, batch size, a per-source sample limit, the table layout, the Protocol fields (its
+  defaults unless given; None ones as typed placeholders, overridable) and groups.
+
+  sources: (root, cache_dir) references -> {source name: make_source spec}, so that
+  --config.root= reaches every source.
+  """
+  import ml_collections  # noqa: PLC0415
+  from ml_collections import config_dict  # noqa: PLC0415
+  c = ml_collections.ConfigDict()
+  c.name = name
+  c.root = config_dict.placeholder(str) if root is None else root
+  c.cache_dir = config_dict.placeholder(str)  # the indoor readers' fused-map cache
+  c.checkpoint = config_dict.placeholder(str)
+  c.model = dict(preset="full", overrides={})
+  c.grid_size = config_dict.placeholder(float)  # None: the model's adaptive grid
+  c.batch_size = 1
+  c.max_samples = config_dict.placeholder(int)  # per source; None = all
+  c.table = table
+  fields = dataclasses.asdict(Protocol(name=name, **protocol))
+  c.protocol = {k: config_dict.placeholder(_OPTIONAL[k]) if v is None else v
+                for k, v in fields.items()}
+  c.sources = sources(c.get_ref("root"), c.get_ref("cache_dir"))
+  c.groups = groups or {}
+  return c
