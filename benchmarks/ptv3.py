@@ -24,6 +24,8 @@ import time
 
 import numpy as np
 
+from timing import median_ms  # benchmarks/timing.py, next to this script
+
 KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "realdata",
                      "kitti_object", "training", "velodyne", "000000.bin")
 
@@ -42,22 +44,13 @@ def room(num_voxels: int, seed: int = 0) -> tuple[np.ndarray, float]:
   return p, float(np.sqrt(2 * area.sum() / num_voxels))
 
 
-def _median_s(fn, reps: int) -> float:
-  times = []
-  for _ in range(reps):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return float(np.median(times))
-
-
 def host(coord: np.ndarray, grid: float, reps: int) -> dict:
   from drs_vpt_jax.models.ptv3_host import structure as st
   perms = st.order_permutations(0)
   build = lambda: st.build_structure(coord, grid, perms)
   s = build()
   caps = st.choose_bucket(s)
-  seconds = _median_s(lambda: st.pad_structure(build(), caps, len(coord)), reps)
+  seconds = median_ms(lambda: st.pad_structure(build(), caps, len(coord)), reps) / 1e3
   return {"raw_points": len(coord), "voxels": s.stages[0].size,
           "stage_sizes": [x.size for x in s.stages], "caps": list(caps), "host_s": seconds}
 
@@ -79,7 +72,7 @@ def encoder_worker(num_points: int, reps: int) -> dict:
   start = time.perf_counter()
   fwd(params, feat, padded).block_until_ready()
   first = time.perf_counter() - start
-  seconds = _median_s(lambda: fwd(params, feat, padded).block_until_ready(), reps)
+  seconds = median_ms(lambda: fwd(params, feat, padded).block_until_ready(), reps) / 1e3
   return {"raw_points": num_points, "voxels": s.stages[0].size, "caps": list(caps),
           "forward_s": seconds, "first_call_s": first,
           "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}

@@ -31,10 +31,12 @@ def _base() -> ml_collections.ConfigDict:
   c.optim = dict(lr=2e-4, warmup_steps=2000, total_steps=200_000, min_lr_ratio=1e-3,
                  weight_decay=0.05, clip_norm=1.0, frozen=[r"^encoder/"],
                  groups=[[r"^sonata/", 0.1], [r"^trunk/pairs_", 0.5]])
-  c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0)
+  c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0,
+                reprojection=dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10))
   c.mesh = dict(data=-1, fsdp=1, rules=[])
   c.train = dict(steps=200_000, log_every=50, checkpoint_every=2000, keep=3, keep_best=1,
-                 nan_limit=20, peak_flops_per_device=config_dict.placeholder(float))
+                 nan_limit=20, peak_flops_per_device=config_dict.placeholder(float),
+                 gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0))
   return c
 
 
@@ -78,12 +80,11 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
                          random_crop=False, num_workers=0, skip_bad=True)
   c.data.grid_size = 0.1
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
-                                         size=16)},
-                every=400, batches=8, batch_size=2)
+                                         size=64)},
+                every=600, batches=32, batch_size=2)
   c.optim = dict(lr=1e-3, warmup_steps=100, total_steps=1200, min_lr_ratio=0.05,
                  weight_decay=0.05, clip_norm=1.0, frozen=[], groups=[])
-  c.train = dict(steps=1200, log_every=25, checkpoint_every=400, keep=2, keep_best=1,
-                 nan_limit=20, peak_flops_per_device=config_dict.placeholder(float))
+  c.train.update(steps=1200, log_every=25, checkpoint_every=400, keep=2)
 
 
 def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:

@@ -137,7 +137,7 @@ def reprojection(out, batch: dict, config: LossConfig) -> tuple[Array, Array]:
   image_hw = batch["images"].shape[2:4]
   strides = tuple(image_hw[0] / f.shape[1] for f in out.pyramids.image_features)
   scan = batch["scan"]
-  return reprojection_loss(batch["T_cam0_scan"], out.alignment.T_levels, out.T_init,
+  return reprojection_loss(batch["T_cam0_scan"], out.alignment.T_levels, out.alignment.T_start,
                            scan["coord_0"], scan["valid_0"], batch["intrinsics"][:, 0], image_hw,
                            strides, config.reprojection)
 

@@ -78,13 +78,38 @@ def init_params(cfg, model_config, rng) -> dict:
   return params
 
 
-def make_train_step(model, tx, schedule, loss_config):
+def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_rot_deg: float,
+                        max_trans_m: float) -> tuple[jax.Array, jax.Array]:
+  """Refinement starts near the truth (PixLoc's training starts) for a `fraction` of the batch.
+
+  T_gt [B, 4, 4] moved on the left (camera frame) by a rotation about a uniform axis by
+  U(0, max_rot_deg) and a translation in a uniform direction of length U(0, max_trans_m).
+  Returns T_start [B, 4, 4] and use_start [B] bool (Bernoulli(fraction)).
+  """
+  k_use, k_axis, k_angle, k_dir, k_len = jax.random.split(key, 5)
+  b, dtype = T_gt.shape[0], T_gt.dtype
+  unit = lambda k: (lambda v: v / jnp.linalg.norm(v, axis=-1, keepdims=True))(
+      jax.random.normal(k, (b, 3), dtype))
+  angle = jnp.deg2rad(max_rot_deg) * jax.random.uniform(k_angle, (b, 1), dtype)
+  length = max_trans_m * jax.random.uniform(k_len, (b, 1), dtype)
+  delta = geo.make_pose(geo.so3_exp(unit(k_axis) * angle), unit(k_dir) * length)
+  return geo.matmul(delta, T_gt), jax.random.bernoulli(k_use, fraction, (b,))
+
+
+def make_train_step(model, tx, schedule, loss_config, gt_starts=None):
+  """The jitted step's body; gt_starts (fraction, max_rot_deg, max_trans_m) starts that
+  fraction of the refinements near the ground truth instead of at the head's pose."""
   def step(state, batch):
     rng, dropout = jax.random.split(jax.random.wrap_key_data(state["rng"]))
+    starts = {}
+    if gt_starts is not None and gt_starts["fraction"] > 0:
+      T_start, use = ground_truth_starts(jax.random.fold_in(dropout, 1), batch["T_cam0_scan"],
+                                         **gt_starts)
+      starts = {"T_start": T_start, "use_start": use}
 
     def loss_fn(params):
       out = model.apply({"params": params}, normalize(batch["images"]), batch["intrinsics"],
-                        batch["scan"], deterministic=False, rngs={"dropout": dropout})
+                        batch["scan"], deterministic=False, rngs={"dropout": dropout}, **starts)
       return losses.total_loss(out, batch, loss_config)
 
     (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
@@ -206,7 +231,8 @@ def train(cfg, workdir: str) -> dict[str, float]:
   parallel.barrier("train_start")  # every process restored and built its data
   state = jax.device_put(state, shardings)
 
-  step_fn = jax.jit(make_train_step(model, tx, schedules["default"], loss_config),
+  step_fn = jax.jit(make_train_step(model, tx, schedules["default"], loss_config,
+                                    cfg.train.gt_starts.to_dict()),
                     out_shardings=(shardings, None), donate_argnums=0)
   eval_fn = jax.jit(lambda p, b: registration_errors(
       model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]), b))

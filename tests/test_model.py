@@ -117,3 +117,16 @@ def test_every_trainable_param_gets_a_gradient(params):
     elif float(jnp.abs(g).max()) == 0.0:
       dead.append(name)
   assert not dead, f"no gradient reaches {dead}"
+
+
+def test_refinement_starts_where_asked(params):
+  """T_start replaces the head's pose as the refinement's start where use_start is set."""
+  images, K, _ = drs_vpt.example_inputs(TINY, batch=1, views=1, image_hw=(42, 56))
+  scan = _batch([900], seed=2)
+  T_start = jnp.eye(4).at[:3, 3].set(jnp.asarray([0.1, 0.0, 4.0]))[None]
+  apply = jax.jit(lambda use: drs_vpt.DRSVPT(TINY).apply(
+      params, images, K, scan, T_start=T_start, use_start=use))
+  moved, kept = apply(jnp.asarray([True])), apply(jnp.asarray([False]))
+  np.testing.assert_array_equal(moved.alignment.T_start, T_start)
+  np.testing.assert_array_equal(kept.alignment.T_start, kept.T_init)
+  np.testing.assert_array_equal(moved.T_init, kept.T_init)  # the head's pose is untouched

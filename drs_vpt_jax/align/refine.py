@@ -27,6 +27,7 @@ Array = jax.Array
 
 
 class RefineResult(NamedTuple):
+  T_start: Array  # [B, 4, 4] where the refinement started
   T_cam_scan: Array  # [B, 4, 4] after the finest level
   T_levels: Array  # [L, B, 4, 4] after each level, coarse to fine
   failed: Array  # [B] bool, a step failed at some level
@@ -91,4 +92,5 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
   T_levels = jnp.stack([o[0] for o in outputs])
   failed_levels = jnp.stack([o[1] for o in outputs])
   trace = jax.tree.map(lambda *x: jnp.stack(x), *[o[2] for o in outputs])
-  return RefineResult(T_levels[-1], T_levels, jnp.any(failed_levels, 0), failed_levels, trace)
+  return RefineResult(T_init, T_levels[-1], T_levels, jnp.any(failed_levels, 0), failed_levels,
+                      trace)

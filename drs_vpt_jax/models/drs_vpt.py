@@ -220,9 +220,11 @@ class DRSVPT(nn.Module):
 
   @nn.compact
   def __call__(self, images: Array, intrinsics: Array, scan: dict[str, Array],
-               align: bool = True, deterministic: bool = True) -> DRSVPTOutput:
+               align: bool = True, deterministic: bool = True, T_start: Array | None = None,
+               use_start: Array | None = None) -> DRSVPTOutput:
     """images [B, V, H, W, 3] normalised; intrinsics [B, V, 3, 3] at (H, W); scan: batched
-    `prepare_scan` dict (one bucket). align: run the unrolled refinement."""
+    `prepare_scan` dict (one bucket). align: run the unrolled refinement, from the head's pose
+    T_init (the paper) or, where use_start [B] (default: everywhere), from T_start [B, 4, 4]."""
     c = self.config
     image_hw = images.shape[2:4]
     voxel_features = self._encode_scan(scan, deterministic)  # [B, N_0, point_dim]
@@ -251,7 +253,11 @@ class DRSVPT(nn.Module):
       levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
                                               image_weights)]
       grid_hw = (image_hw[0] // PATCH, image_hw[1] // PATCH)
-      alignment = refine(T_init, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
+      start = T_init
+      if T_start is not None:
+        start = T_start if use_start is None else jnp.where(use_start[:, None, None], T_start,
+                                                              T_init)
+      alignment = refine(start, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
                          damping, level_pixel_maps(grid_hw, c.pyramid.levels, PATCH))
     return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
 

@@ -1,0 +1,23 @@
+"""train.ground_truth_starts: PixLoc-style refinement starts near the ground truth."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax import train
+
+
+def test_starts_stay_within_their_ranges_and_fraction():
+  T_gt = geo.make_pose(geo.so3_exp(jnp.asarray([[0.3, -0.2, 0.1]] * 4000)),
+                       jnp.asarray([[1.0, 2.0, 3.0]] * 4000))
+  T, use = train.ground_truth_starts(jax.random.key(0), T_gt, 0.3, 15.0, 1.0)
+  delta = geo.compose(T, geo.inverse(T_gt))  # the move, in the camera frame
+  rot = np.rad2deg(np.asarray(geo.rotation_angle(geo.rotation(delta))))
+  trans = np.linalg.norm(np.asarray(geo.translation(delta)), axis=-1)
+  assert rot.max() <= 15.0 + 1e-3 and trans.max() <= 1.0 + 1e-5
+  assert 6.5 < np.median(rot) < 8.5 and 0.45 < np.median(trans) < 0.55  # U(0, max) medians
+  assert abs(np.mean(np.asarray(use)) - 0.3) < 0.03
+  T0, use0 = train.ground_truth_starts(jax.random.key(1), T_gt[:8], 1.0, 0.0, 0.0)
+  np.testing.assert_allclose(T0, T_gt[:8], atol=1e-6)
+  assert bool(jnp.all(use0))
