@@ -6,7 +6,8 @@ r"""Training configs: the paper's mix (`full`) and the embedded synthetic defaul
 
 `synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points and an
 easy perturbation: yaw within 20 degrees and 1 m on the camera's x-z plane) and, with no
-pretrained weights here, trains the image encoder too (Sonata stays fixed, see below). `full` is the paper's recipe: ViT-L +
+pretrained weights here, trains the image encoder too (Sonata stays fixed, see below); its
+reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py). `full` is the paper's recipe: ViT-L +
 Sonata + the 24-block trunk initialised from MapAnything V1 and Sonata, 4 views at 518 long
 side, 50k points, the wide-baseline perturbation, bf16 compute, FSDP over the trunk.
 """
@@ -32,7 +33,8 @@ def _base() -> ml_collections.ConfigDict:
                  weight_decay=0.05, clip_norm=1.0, frozen=[r"^encoder/"],
                  groups=[[r"^sonata/", 0.1], [r"^trunk/pairs_", 0.5]])
   c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0,
-                reprojection=dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10))
+                reprojection=dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10,
+                                  depth_weight=0.0))
   c.mesh = dict(data=-1, fsdp=1, rules=[])
   c.train = dict(steps=200_000, log_every=50, checkpoint_every=2000, keep=3, keep_best=1,
                  nan_limit=20, peak_flops_per_device=config_dict.placeholder(float),
@@ -82,6 +84,9 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
                                          size=64)},
                 every=600, batches=32, batch_size=2)
+  # The paper's pixel loss rewards pushing a misaligned scan away from the camera (its image
+  # shrinks, and every residual with it); the depth term removes that drift (align/loss.py).
+  c.loss.reprojection.depth_weight = 1.0
   c.optim = dict(lr=1e-3, warmup_steps=100, total_steps=1200, min_lr_ratio=0.05,
                  weight_decay=0.05, clip_norm=1.0, frozen=[], groups=[])
   c.train.update(steps=1200, log_every=25, checkpoint_every=400, keep=2)

@@ -72,3 +72,25 @@ def test_loss_gradient_reaches_features_through_refinement():
     for g in lv:
       assert np.isfinite(np.asarray(g)).all()
   assert np.abs(np.asarray(grads[-1].image_features)).max() > 0
+
+
+def test_depth_weight_sees_what_pixels_do_not():
+  """Pushing the scan 5 % further away barely moves pixels; depth_weight adds w f dz / z_gt."""
+  p, mask = _setup()
+  p_gt = np.asarray(geo.transform(p.T_gt, p.points), np.float64)
+  dz = 0.05 * float(np.median(p_gt[..., 2]))
+  T_far = geo.matmul(geo.se3_exp(jnp.array([0, 0, dz, 0, 0, 0])), p.T_gt)
+  T_levels = jnp.stack([T_far] * 3)
+  config = lambda w: align.ReprojectionLossConfig(gate=False, depth_weight=w)
+  _, pixels = align.reprojection_loss(p.T_gt, T_levels, p.T_gt, p.points, mask, p.K,
+                                      p.image_hw, STRIDES, config(0.0))
+  _, both = align.reprojection_loss(p.T_gt, T_levels, p.T_gt, p.points, mask, p.K,
+                                    p.image_hw, STRIDES, config(2.0))
+  uv_gt, vis = geo.project(jnp.asarray(p_gt, jnp.float32), p.K, p.image_hw)
+  uv, _ = geo.project(geo.transform(T_far, p.points), p.K, p.image_hw)
+  f = np.mean(np.asarray(geo.focal_center(p.K)[0]), -1)[:, None]
+  e = (np.sum((np.asarray(uv, np.float64) - np.asarray(uv_gt))**2, -1)
+       + (2.0 * f * dz / p_gt[..., 2])**2)
+  expected = np.array([np.mean((np.sqrt(e[b] + 4) - 2)[np.asarray(vis[b])]) for b in range(2)])
+  np.testing.assert_allclose(np.asarray(both[0]), expected, rtol=1e-4)
+  assert float(jnp.min(both[0] - pixels[0])) > 1.0  # the depth error dominates

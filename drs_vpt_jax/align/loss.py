@@ -9,6 +9,14 @@ Choices (PixLoc's, reference note A11; the paper writes only sum_p sum_j rho(|..
     `success_factor * stride` of that level (3 * 4 = 12 px after a 1/4 level) when `gate`
     (each level gated on its predecessor only, not cumulatively);
   - an element with fewer than `min_points` co-visible points contributes zero.
+
+Pixels are blind to depth: a pose that cannot line the scan up lowers the pixel error by
+pushing the scan away, since shrinking its image shrinks every residual with it (to first
+order, d/dk sum |k (u - c) + k e - (u - c)|^2 at k = 1 is 2 sum |e|^2 > 0 for misalignments e
+uncorrelated with the radius u - c). Trained like that, the coarse level learns an energy that
+drifts along the optical axis. `depth_weight` w > 0 adds each point's depth error in pixels,
+e^2 = |du|^2 + (w f dz / z_gt)^2 (f the mean focal length): a pixel of depth error per pixel of
+image error at w = 1. w = 0 is the paper's loss.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ class ReprojectionLossConfig:
   gate: bool = True
   success_factor: float = 3.0
   min_points: int = 10
+  depth_weight: float = 0.0
 
 
 def reprojection_loss(T_gt: Array, T_levels: Array, T_init: Array, points: Array,
@@ -44,14 +53,22 @@ def reprojection_loss(T_gt: Array, T_levels: Array, T_init: Array, points: Array
   T_gt, T_init [B, 4, 4]; T_levels [L, B, 4, 4] coarse to fine; points [B, N, 3] scan frame;
   point_mask [B, N]; K [B, 3, 3]; level_strides: image size / map size of each level.
   """
-  uv_gt, vis_gt = geo.project(geo.transform(T_gt, points), K, image_hw)
+  p_gt = geo.transform(T_gt, points)
+  uv_gt, vis_gt = geo.project(p_gt, K, image_hw)
   _, vis_init = geo.project(geo.transform(T_init, points), K, image_hw)
   mask = point_mask & vis_gt & vis_init
   count = jnp.sum(mask, -1)
+  # Depth error to pixels: w f / z_gt per point (z_gt > 0 wherever mask is set).
+  depth_px = (config.depth_weight * jnp.mean(geo.focal_center(K)[0], -1)[..., None]
+              / jnp.maximum(p_gt[..., 2], 1e-3))
 
   def level_error(T):
-    uv, _ = geo.project(geo.transform(T, points), K, image_hw)
-    rho, _ = _PSEUDO_HUBER(jnp.sum((uv - uv_gt)**2, -1))
+    p = geo.transform(T, points)
+    uv, _ = geo.project(p, K, image_hw)
+    sq = jnp.sum((uv - uv_gt)**2, -1)
+    if config.depth_weight:
+      sq = sq + (depth_px * (p[..., 2] - p_gt[..., 2]))**2
+    rho, _ = _PSEUDO_HUBER(sq)
     mean = jnp.sum(jnp.where(mask, rho / 4, 0.0), -1) / jnp.maximum(count, 1)
     return jnp.minimum(mean, config.clamp)
 
