@@ -78,6 +78,12 @@ def init_params(cfg, model_config, rng) -> dict:
   return params
 
 
+def _directions(key: jax.Array, n: int, dtype) -> jax.Array:
+  """n uniform unit vectors [n, 3]."""
+  v = jax.random.normal(key, (n, 3), dtype)
+  return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+
+
 def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_rot_deg: float,
                         max_trans_m: float) -> tuple[jax.Array, jax.Array]:
   """Refinement starts near the truth (PixLoc's training starts) for a `fraction` of the batch.
@@ -88,11 +94,10 @@ def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_ro
   """
   k_use, k_axis, k_angle, k_dir, k_len = jax.random.split(key, 5)
   b, dtype = T_gt.shape[0], T_gt.dtype
-  unit = lambda k: (lambda v: v / jnp.linalg.norm(v, axis=-1, keepdims=True))(
-      jax.random.normal(k, (b, 3), dtype))
   angle = jnp.deg2rad(max_rot_deg) * jax.random.uniform(k_angle, (b, 1), dtype)
   length = max_trans_m * jax.random.uniform(k_len, (b, 1), dtype)
-  delta = geo.make_pose(geo.so3_exp(unit(k_axis) * angle), unit(k_dir) * length)
+  delta = geo.make_pose(geo.so3_exp(_directions(k_axis, b, dtype) * angle),
+                        _directions(k_dir, b, dtype) * length)
   return geo.matmul(delta, T_gt), jax.random.bernoulli(k_use, fraction, (b,))
 
 
