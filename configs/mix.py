@@ -7,9 +7,10 @@ r"""Training configs: the paper's mix (`full`) and the embedded synthetic defaul
 `synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points and an
 easy perturbation: yaw within 20 degrees and 1 m on the camera's x-z plane) and, with no
 pretrained weights here, trains the image encoder too (Sonata stays fixed, see below); its
-reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py). `full` is the paper's recipe: ViT-L +
-Sonata + the 24-block trunk initialised from MapAnything V1 and Sonata, 4 views at 518 long
-side, 50k points, the wide-baseline perturbation, bf16 compute, FSDP over the trunk.
+reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py).
+`full` is the paper's recipe: ViT-L + Sonata + the 24-block trunk initialised from MapAnything
+V1 and Sonata, 4 views at 518 long side, 50k points, the wide-baseline perturbation, bf16
+compute, FSDP over the trunk.
 """
 
 import ml_collections

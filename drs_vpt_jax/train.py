@@ -17,6 +17,7 @@ data iterator + config) every `checkpoint_every` steps; a restarted run resumes 
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -152,12 +153,12 @@ def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
   return errors
 
 
-def evaluate(eval_fn, params, evals, batches: int) -> dict[str, float]:
-  """Median errors per held-out source and pose (raw head, each level)."""
+def evaluate(eval_fn, params, evals) -> dict[str, float]:
+  """Median errors per held-out source and pose (raw head, each level); evals: (name, batches)."""
   results = {}
-  for name, dataset in evals:
+  for name, batches in evals:
     collected: dict[str, list] = {}
-    for _, batch in zip(range(batches), iter(dataset)):
+    for batch in batches:
       for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch)).items():
         collected.setdefault(k, []).append(np.asarray(v))
     for k, v in collected.items():  # NaN: an element with no voxel in view (reproj_px)
@@ -213,6 +214,9 @@ def train(cfg, workdir: str) -> dict[str, float]:
   mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)
   loss_config = replace_nested(losses.LossConfig(), cfg.loss)
   train_data, evals = build_pipelines(cfg, model_config)
+  # Every evaluation sees the same held-out batches: render and build them once.
+  evals = [(name, list(itertools.islice(iter(dataset), cfg.eval.batches)))
+           for name, dataset in evals]
   data_iter = iter(train_data)
 
   rng = jax.random.key(cfg.seed)
@@ -245,7 +249,7 @@ def train(cfg, workdir: str) -> dict[str, float]:
   untrained_path = os.path.join(workdir, "eval_untrained.json")
   if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
     with open(untrained_path, "w") as f:  # the baseline a trained model must beat
-      json.dump(evaluate(eval_fn, state["params"], evals, cfg.eval.batches), f, indent=1)
+      json.dump(evaluate(eval_fn, state["params"], evals), f, indent=1)
   config_json = json.loads(cfg.to_json())
   flops, bad_in_a_row, last_eval = None, 0, {}
   timer, done_at_timer = time.perf_counter(), int(state["step"])
@@ -273,14 +277,14 @@ def train(cfg, workdir: str) -> dict[str, float]:
             f"lr {scalars['lr']:.2e}  {rate:.2f} steps/s", flush=True)
       timer, done_at_timer = time.perf_counter(), done
     if evals and (done % cfg.eval.every == 0 or done == cfg.train.steps):
-      last_eval = evaluate(eval_fn, state["params"], evals, cfg.eval.batches)
+      last_eval = evaluate(eval_fn, state["params"], evals)
       writer.write(done, last_eval)
     if done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps:
       proxy = {"eval_loss_proxy": float(np.mean([v for k, v in last_eval.items()
                                                  if k.endswith("trans_m_median")] or [0.0]))}
       ckpt.save(done, state, data_iter, config_json, metrics=proxy)
   if evals and not last_eval:  # resumed at the last step: evaluate what was restored
-    last_eval = evaluate(eval_fn, state["params"], evals, cfg.eval.batches)
+    last_eval = evaluate(eval_fn, state["params"], evals)
   ckpt.close()
   writer.close()
   untrained = json.load(open(untrained_path)) if os.path.isfile(untrained_path) else {}

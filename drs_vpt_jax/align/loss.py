@@ -4,7 +4,7 @@ Choices (PixLoc's, reference note A11; the paper writes only sum_p sum_j rho(|..
   - all levels are measured in full-resolution pixels, e_j = |pi(T_gt P_j) - pi(T_p P_j)|^2;
   - rho is Barron alpha = 1, c = 2 divided by 4: sqrt(e + 4) - 2, ~e/4 near 0, ~|du| far;
   - per element and level, a mean over the points visible under both the ground-truth and
-    the initial pose, clamped at `clamp` (50 px) so a lost element cannot dominate;
+    the refinement's starting pose, clamped at `clamp` (50 px) so a lost element cannot dominate;
   - levels are averaged; a finer level counts only if the previous level's error was below
     `success_factor * stride` of that level (3 * 4 = 12 px after a 1/4 level) when `gate`
     (each level gated on its predecessor only, not cumulatively);
@@ -43,20 +43,21 @@ class ReprojectionLossConfig:
   depth_weight: float = 0.0
 
 
-def reprojection_loss(T_gt: Array, T_levels: Array, T_init: Array, points: Array,
+def reprojection_loss(T_gt: Array, T_levels: Array, T_start: Array, points: Array,
                       point_mask: Array, K: Array, image_hw: tuple[int, int],
                       level_strides: tuple[float, ...],
                       config: ReprojectionLossConfig = ReprojectionLossConfig()
                       ) -> tuple[Array, Array]:
   """Loss per element [B] and the clamped error per level [L, B] (full-resolution pixels).
 
-  T_gt, T_init [B, 4, 4]; T_levels [L, B, 4, 4] coarse to fine; points [B, N, 3] scan frame;
-  point_mask [B, N]; K [B, 3, 3]; level_strides: image size / map size of each level.
+  T_gt, T_start (where the refinement began) [B, 4, 4]; T_levels [L, B, 4, 4] coarse to
+  fine; points [B, N, 3] scan frame; point_mask [B, N]; K [B, 3, 3]; level_strides: image
+  size / map size of each level.
   """
   p_gt = geo.transform(T_gt, points)
   uv_gt, vis_gt = geo.project(p_gt, K, image_hw)
-  _, vis_init = geo.project(geo.transform(T_init, points), K, image_hw)
-  mask = point_mask & vis_gt & vis_init
+  _, vis_start = geo.project(geo.transform(T_start, points), K, image_hw)
+  mask = point_mask & vis_gt & vis_start
   count = jnp.sum(mask, -1)
   # Depth error to pixels: w f / z_gt per point (z_gt > 0 wherever mask is set).
   depth_px = (config.depth_weight * jnp.mean(geo.focal_center(K)[0], -1)[..., None]
@@ -65,9 +66,7 @@ def reprojection_loss(T_gt: Array, T_levels: Array, T_init: Array, points: Array
   def level_error(T):
     p = geo.transform(T, points)
     uv, _ = geo.project(p, K, image_hw)
-    sq = jnp.sum((uv - uv_gt)**2, -1)
-    if config.depth_weight:
-      sq = sq + (depth_px * (p[..., 2] - p_gt[..., 2]))**2
+    sq = jnp.sum((uv - uv_gt)**2, -1) + (depth_px * (p[..., 2] - p_gt[..., 2]))**2
     rho, _ = _PSEUDO_HUBER(sq)
     mean = jnp.sum(jnp.where(mask, rho / 4, 0.0), -1) / jnp.maximum(count, 1)
     return jnp.minimum(mean, config.clamp)
