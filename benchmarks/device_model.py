@@ -4,7 +4,8 @@ r"""Full-size DRS-VPT on one accelerator: forward, train step and `Registrar` la
 
 The `full` preset computing in bf16 (float32 params, norms, heads and alignment), batch 1 of
 4 views at 392 x 518 and benchmarks/ptv3.py's room scan with about --points level-0 voxels.
-Attention uses cuDNN's fused kernel when it accepts the inputs, else XLA's (printed).
+Attention is "auto" (models/attention.py: cuDNN's fused kernel for bf16 on NVIDIA GPUs, the
+Pallas splash kernel on TPUs), with XLA's as the fallback if that fails (printed).
   - forward: the whole model with the 3 x 5 alignment;
   - train step: train.make_train_step (the paper's loss through the unrolled alignment, AdamW
     by parameter group, DINOv2 frozen, NaN guard) on a 1-device mesh;
@@ -18,7 +19,6 @@ Prints JSON; benchmarks/device_model.sh runs it with a time limit.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 
@@ -101,11 +101,11 @@ def main():
             "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
             "preset": args.preset, "inputs": "4 views 392x518, batch 1, bf16 compute",
             "voxels": int(scan["size_0"][0]), "point_tokens": base.num_point_tokens}
-  for impl in ("cudnn", None):
-    config = dataclasses.replace(base, trunk=dataclasses.replace(base.trunk, attention_impl=impl))
+  for impl in ("auto", "xla"):
+    config = base.with_attention(impl)
     try:
       result |= run(config)
-      result["attention"] = (impl or "xla") if jax.default_backend() == "gpu" else "cpu"
+      result["attention"] = impl
       break
     except Exception as e:  # noqa: BLE001 (cuDNN refuses some shapes/masks: fall back)
       result[f"attention_{impl}_error"] = f"{type(e).__name__}: {str(e)[:300]}"

@@ -36,7 +36,7 @@ def _base() -> ml_collections.ConfigDict:
   c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0,
                 reprojection=dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10,
                                   depth_weight=0.0))
-  c.mesh = dict(data=-1, fsdp=1, rules=[])
+  c.mesh = dict(data=-1, fsdp=1, rules=())
   c.train = dict(steps=200_000, log_every=50, checkpoint_every=2000, keep=3, keep_best=1,
                  nan_limit=20, peak_flops_per_device=config_dict.placeholder(float),
                  gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0))
@@ -45,8 +45,7 @@ def _base() -> ml_collections.ConfigDict:
 
 def _full(c: ml_collections.ConfigDict) -> None:
   c.model.overrides = {"dtype": "bfloat16", "sonata": {"dtype": "bfloat16", "remat": True},
-                       "trunk": {"dtype": "bfloat16", "remat": "dots_no_batch",
-                                 "attention_impl": "cudnn"},
+                       "trunk": {"dtype": "bfloat16", "remat": "dots_no_batch"},
                        "align": {"batch_mode": "vmap"}}
   root = "/data"  # each dataset's root; override per cluster (--config.data.sources.kitti.root=)
   c.data.sources = {
@@ -60,9 +59,9 @@ def _full(c: ml_collections.ConfigDict) -> None:
   }
   c.data.weights = {"kitti": 3.0, "nuscenes": 3.0, "sevenscenes": 1.0, "synthetic": 1.0}
   c.data.pipeline.batch_size = 2  # per host
-  c.mesh = dict(data=-1, fsdp=8, rules=[[r"^trunk/pairs_.*kernel$", "fsdp"],
-                                        [r"^encoder/blocks_.*kernel$", "fsdp"],
-                                        [r"^sonata/.*kernel$", "fsdp"]])
+  c.mesh = dict(data=-1, fsdp=8, rules=((r"^trunk/pairs_.*kernel$", "fsdp"),
+                                        (r"^encoder/blocks_.*kernel$", "fsdp"),
+                                        (r"^sonata/.*kernel$", "fsdp")))
   c.eval.sources = {"kitti_09": dict(kind="kitti_odometry", root=f"{root}/kitti_odometry",
                                      sequences=["09", "10"])}
 

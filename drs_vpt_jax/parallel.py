@@ -30,10 +30,10 @@ import jax
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
 
+from drs_vpt_jax.models.attention import BATCH_AXES
 from drs_vpt_jax.optim import param_path
 
 log = logging.getLogger(__name__)
-BATCH_AXES = ("data", "fsdp")
 
 
 def _multi_process_env() -> bool:

@@ -166,7 +166,7 @@ class Registrar:
   # Device side.
   def _program(self, key: tuple, images, intrinsics, scan):
     if key not in self.programs:
-      fn = jax.jit(lambda p, im, K, s: self.model.apply({"params": p}, normalize(im), K, s))
+      fn = forward_fn(self.model)
       self.programs[key] = fn.lower(self.params, images, intrinsics, scan).compile()
     return self.programs[key]
 
@@ -212,7 +212,7 @@ class Registrar:
       K = jnp.broadcast_to(jnp.asarray(geo.intrinsics(size[1], size[1], size[1] / 2,
                                                       size[0] / 2)), (batch, views, 3, 3))
       scan = jax.tree.map(lambda x: jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype),
-                          _scan_shapes(self._builders[bucket]))
+                          scan_shapes(self._builders[bucket]))
       self._program(((batch, views) + size + (3,), bucket), images, K, scan)
     return time.perf_counter() - start
 
@@ -225,7 +225,12 @@ def _abstract_params(config: drs_vpt.DRSVPTConfig) -> Any:
   return jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
 
 
-def _scan_shapes(builder: ScanBuilder) -> dict:
+def forward_fn(model: drs_vpt.DRSVPT):
+  """The jitted inference program: (params, uint8 images, intrinsics, scan) -> the output."""
+  return jax.jit(lambda p, im, K, s: model.apply({"params": p}, normalize(im), K, s))
+
+
+def scan_shapes(builder: ScanBuilder) -> dict:
   """Array shapes [1, ...] of a padded scan at `builder`'s caps (from a tiny cloud)."""
   points = np.random.default_rng(0).uniform(-1, 1, (64, 3))
   return builder.pad([builder.build(points)])

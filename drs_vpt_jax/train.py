@@ -46,14 +46,21 @@ from drs_vpt_jax.utils.config import replace_nested
 log = logging.getLogger("drs_vpt_jax.train")
 
 
+def pipeline_and_builder(cfg, model_config: drs_vpt.DRSVPTConfig
+                         ) -> tuple[pipeline.PipelineConfig, ScanBuilder]:
+  """The config's pipeline settings and the model's scan preparation at fixed Sonata caps
+  (`worst_case_caps(point_budget)`: every batch has one shape, the step compiles once)."""
+  pipe = replace_nested(pipeline.PipelineConfig(batch_size=1), cfg.data.pipeline)
+  return pipe, ScanBuilder(model_config.num_point_tokens, model_config.token_order,
+                           cfg.data.grid_size, caps=worst_case_caps(pipe.point_budget))
+
+
 def build_pipelines(cfg, model_config: drs_vpt.DRSVPTConfig, shard_index: int | None = None,
                     shard_count: int | None = None):
   """(train IterDataset, [(name, eval IterDataset)]) for a host's shard (default this
   process's); every batch has the same shapes (fixed Sonata caps from the point budget), so
   the step compiles once."""
-  pipe = replace_nested(pipeline.PipelineConfig(batch_size=1), cfg.data.pipeline)
-  builder = ScanBuilder(model_config.num_point_tokens, model_config.token_order,
-                        cfg.data.grid_size, caps=worst_case_caps(pipe.point_budget))
+  pipe, builder = pipeline_and_builder(cfg, model_config)
   shard = dict(shard_index=jax.process_index() if shard_index is None else shard_index,
                shard_count=jax.process_count() if shard_count is None else shard_count)
   pipe = replace_nested(pipe, {"seed": cfg.seed})
@@ -206,12 +213,54 @@ def step_flops(model_config, state, batch, loss_config) -> float:
   return float((cost[0] if isinstance(cost, list) else cost)["flops"])
 
 
+def make_state(params: Any, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
+  """The train state: step, params, optimizer state and the step's RNG key data."""
+  return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
+          "rng": jax.random.key_data(rng)}
+
+
+def state_shardings(state: dict, tx: optax.GradientTransformation, mesh,
+                    rules) -> dict:
+  """NamedShardings of the train state: params by the FSDP rules, each Adam moment as its
+  param (optax.tree_map_params), counters and the RNG replicated."""
+  replicated = NamedSharding(mesh, P())
+  params = parallel.param_sharding(state["params"], mesh, rules)
+  masked = lambda x: isinstance(x, optax.MaskedNode)  # a leaf outside its parameter group
+  opt_state = optax.tree_map_params(tx, lambda x, s: x if masked(x) else s, state["opt_state"],
+                                    params, transform_non_params=lambda _: replicated,
+                                    is_leaf=masked)
+  return {"step": replicated, "params": params, "opt_state": opt_state, "rng": replicated}
+
+
+def build_training(cfg, model_config: drs_vpt.DRSVPTConfig, mesh, params: Any):
+  """(state, shardings, jitted step) for `params` (arrays, or ShapeDtypeStructs for
+  ahead-of-time compilation): the optimizer by parameter group, the state's shardings and the
+  step with the state donated. Trace it under `jax.set_mesh(mesh)` (attention kernels that XLA
+  cannot partition run in shard_map over the mesh)."""
+  model = drs_vpt.DRSVPT(model_config)
+  loss_config = replace_nested(losses.LossConfig(), cfg.loss)
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  rng = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+  state = jax.eval_shape(lambda p: make_state(p, tx, rng), params) if isinstance(
+      jax.tree.leaves(params)[0], jax.ShapeDtypeStruct) else make_state(params, tx, rng)
+  shardings = state_shardings(state, tx, mesh, cfg.mesh.rules)
+  step = jax.jit(make_train_step(model, tx, schedules["default"], loss_config,
+                                 cfg.train.gt_starts.to_dict()),
+                 out_shardings=(shardings, None), donate_argnums=0)
+  return state, shardings, step
+
+
 def train(cfg, workdir: str) -> dict[str, float]:
   """Run (or resume) the training of `cfg` in `workdir`; returns the final evaluation."""
+  mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)
+  with jax.set_mesh(mesh):
+    return _train(cfg, workdir, mesh)
+
+
+def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   os.makedirs(workdir, exist_ok=True)
   model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   model = drs_vpt.DRSVPT(model_config)
-  mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)
   loss_config = replace_nested(losses.LossConfig(), cfg.loss)
   train_data, evals = build_pipelines(cfg, model_config)
   # Every evaluation sees the same held-out batches: render and build them once.
@@ -219,15 +268,8 @@ def train(cfg, workdir: str) -> dict[str, float]:
            for name, dataset in evals]
   data_iter = iter(train_data)
 
-  rng = jax.random.key(cfg.seed)
-  params = init_params(cfg, model_config, rng)
-  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.fold_in(rng, 1))}
-  replicated = NamedSharding(mesh, P())
-  shardings = {"step": replicated, "params": parallel.param_sharding(params, mesh, cfg.mesh.rules),
-               "opt_state": jax.tree.map(lambda _: replicated, state["opt_state"]),
-               "rng": replicated}
+  params = init_params(cfg, model_config, jax.random.key(cfg.seed))
+  state, shardings, step_fn = build_training(cfg, model_config, mesh, params)
   ckpt = Checkpointer(workdir, cfg.train.keep, cfg.train.keep_best,
                       best_metric="eval_loss_proxy")
   abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
@@ -239,10 +281,6 @@ def train(cfg, workdir: str) -> dict[str, float]:
     print(f"resumed from step {start}", flush=True)
   parallel.barrier("train_start")  # every process restored and built its data
   state = jax.device_put(state, shardings)
-
-  step_fn = jax.jit(make_train_step(model, tx, schedules["default"], loss_config,
-                                    cfg.train.gt_starts.to_dict()),
-                    out_shardings=(shardings, None), donate_argnums=0)
   eval_fn = jax.jit(lambda p, b: registration_errors(
       model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]), b))
   writer = MetricWriter(workdir)

@@ -10,6 +10,7 @@ the rest of the level and is flagged.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -21,6 +22,9 @@ from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.align.solver import damped_step
 
 Array = jax.Array
+
+
+CPU_CHUNK = 1024
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,8 +39,9 @@ class AlignConfig:
   normalize_features: bool = True
   detach_between_levels: bool = True
   remat: bool = False  # jax.checkpoint each iteration (memory for backward)
-  # Points per block when accumulating the normal equations (cache blocking). None: 1024 on
-  # CPU (linear in N; 1.8x faster at N = 50k, measured), one block on GPU/TPU.
+  # Points per block when accumulating the normal equations (cache blocking). None: by the
+  # platform compiled for (lax.platform_dependent): 1024 on CPU (linear in N; 1.8x faster at
+  # N = 50k, measured), one block on GPU/TPU (points padded to a multiple of 1024 either way).
   chunk_size: int | None = None
   # Batch elements solved with jax.vmap ("vmap") or one after another with lax.map ("map").
   # On a single-threaded CPU, map is 1.6x faster at batch 8 x 20k points (XLA:CPU's batched
@@ -48,10 +53,8 @@ class AlignConfig:
       raise ValueError(f"batch_mode must be 'map' or 'vmap', got {self.batch_mode!r}")
 
   def points_per_chunk(self, num_points: int) -> int:
-    chunk = self.chunk_size
-    if chunk is None:
-      chunk = 1024 if jax.default_backend() == "cpu" else num_points
-    return max(1, min(chunk, num_points))
+    """The block the point axis is padded to (the CPU block when chunk_size is None)."""
+    return max(1, min(self.chunk_size or CPU_CHUNK, num_points))
 
 
 class PyramidLevel(NamedTuple):
@@ -88,7 +91,15 @@ def accumulate_normal_equations(T: Array, points: Array, level: PyramidLevel, K:
   """The IRLS system of one level at T, summed over blocks of points (one element)."""
   chunk = config.points_per_chunk(points.shape[0])
   points, level = pad_points(points, level, chunk)
+  if config.chunk_size is None:
+    return jax.lax.platform_dependent(
+        T, points, level, K, cpu=functools.partial(_summed_blocks, chunk=chunk, config=config),
+        default=functools.partial(_summed_blocks, chunk=points.shape[0], config=config))
+  return _summed_blocks(T, points, level, K, chunk, config)
 
+
+def _summed_blocks(T: Array, points: Array, level: PyramidLevel, K: Array, chunk: int,
+                   config: AlignConfig) -> NormalEquations:
   def system(p, f, w):
     lin = linearize(T, p, f, w, level.image_features, level.image_weights, K,
                     border=config.border, min_depth=config.min_depth)

@@ -156,6 +156,23 @@ def build_pipeline(sources: dict[str, Source], weights: dict[str, float] | None,
   return it
 
 
+def blank_batch(config: PipelineConfig, builder: Builder, views: int) -> dict:
+  """One batch of this pipeline's shapes and dtypes (batch_size examples of `views` blank
+  images and a small cloud), through the same transforms as real data: the shapes a train
+  step compiles for, without reading a dataset (ahead-of-time compilation, drs_vpt_jax.aot)."""
+  h, w = config.image_hw
+  K = np.array([[w, 0.0, w / 2], [0.0, w, h / 2], [0.0, 0.0, 1.0]], np.float32)
+  points = np.random.default_rng(0).uniform(-2.0, 2.0, (256, 3)) + np.array([0.0, 0.0, 6.0])
+  sample = Sample(np.zeros((views, h, w, 3), np.uint8), np.tile(K, (views, 1, 1)),
+                  np.tile(np.eye(4, dtype=np.float32), (views, 1, 1)), points.astype(np.float32),
+                  np.eye(4, dtype=np.float32), True, "blank", "blank",
+                  tuple(map(str, range(views))), depth=np.ones((views, h, w), np.float32))
+  example = ToExample(dataclasses.replace(config, perturbation="none", random_crop=False),
+                      builder)
+  item = example.random_map((sample, 0, 0, 0), np.random.default_rng(0))
+  return Collate(builder)([item] * config.batch_size)
+
+
 def host_shard() -> tuple[int, int]:
   """(process index, process count) of this JAX process."""
   import jax  # noqa: PLC0415

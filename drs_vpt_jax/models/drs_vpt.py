@@ -32,6 +32,7 @@ from drs_vpt_jax.models.heads.pyramid import (ImagePyramid, PointPyramid, Pyrami
                                               level_pixel_maps)
 from drs_vpt_jax.models.heads.scale import ScaleHead
 from drs_vpt_jax.models.heads.scan import GatedFusion, ScanHead
+from drs_vpt_jax.models.attention import mesh_batch_axes
 from drs_vpt_jax.models.ptv3 import PTv3Config, Sonata
 from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
 from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
@@ -62,6 +63,14 @@ class DRSVPTConfig:
   token_order: str = "hilbert"
   dtype: Any = jnp.float32  # compute dtype of the encoder (see with_compute_dtype)
   query_block: int = 256  # the encoder's CPU attention blocking (models/attention.py)
+  attention: str = "auto"  # the encoder's attention (models/attention.py)
+
+  def with_attention(self, implementation: str) -> DRSVPTConfig:
+    """Encoder, Sonata and trunk on one attention implementation (models/attention.py)."""
+    return dataclasses.replace(
+        self, attention=implementation,
+        sonata=dataclasses.replace(self.sonata, attention=implementation),
+        trunk=dataclasses.replace(self.trunk, attention=implementation))
 
   def with_compute_dtype(self, dtype: Any) -> DRSVPTConfig:
     """Encoder, Sonata and trunk computing in `dtype` (params, norms, heads stay float32)."""
@@ -193,13 +202,16 @@ class DRSVPT(nn.Module):
   def _encode_images(self, images: Array) -> Array:
     c = self.config
     b, v = images.shape[:2]
-    tokens, _ = DinoV2(c.encoder, c.encoder_frozen, c.query_block, c.dtype, name="encoder")(
+    tokens, _ = DinoV2(c.encoder, c.encoder_frozen, c.query_block, c.dtype, c.attention,
+                       name="encoder")(
         images.reshape((b * v,) + images.shape[2:]))
     return tokens.reshape((b, v) + tokens.shape[1:])
 
   def _encode_scan(self, scan: dict[str, Array], deterministic: bool) -> Array:
+    # One cloud per Sonata call; under a mesh the vmapped batch axis keeps its sharding, so
+    # the per-cloud kernels (attention's shard_map) see one example per device.
     run = nn.vmap(lambda m, f, s: m(f, s, deterministic)[0], variable_axes={"params": None},
-                  split_rngs={"params": False, "dropout": True})
+                  split_rngs={"params": False, "dropout": True}, spmd_axis_name=mesh_batch_axes() or None)
     features = run(Sonata(self.config.sonata, name="sonata"), scan["feat"], scan)
     return jax.lax.stop_gradient(features) if self.config.sonata_frozen else features
 

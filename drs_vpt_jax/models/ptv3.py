@@ -42,6 +42,7 @@ class PTv3Config:
   remat: bool = False
   dtype: jnp.dtype = jnp.float32  # compute dtype of matmuls; params and norms stay float32
   query_block: int = 256  # CPU attention blocking (models/attention.py)
+  attention: str = "auto"  # models/attention.py: the kernel follows the compile platform
 
   @property
   def upcast_channels(self) -> int:
@@ -75,6 +76,7 @@ class Block(nn.Module):
   mlp_ratio: int
   dtype: jnp.dtype
   query_block: int = 256
+  attention: str = "auto"
 
   @nn.compact
   def __call__(self, x: Array, valid: Array, neighbours: Array, gather: Array,
@@ -88,8 +90,10 @@ class Block(nn.Module):
     qkv = dense(3 * c, "qkv")(_ln("norm1")(x))
     p, k = gather.shape
     qkv = _with_zero_row(qkv)[gather].reshape(p, k, 3, self.heads, c // self.heads)
+    # One cloud per call (vmapped over the batch): the patches are not the sharded batch.
     out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], key_valid,
-                                query_block=self.query_block)
+                                query_block=self.query_block, implementation=self.attention,
+                                batch_sharded=False)
     out = out.reshape(p * k, c)[unpatch]
     drop = DropPath(self.drop_path)
     x = x + drop(dense(c, "proj")(out), deterministic)
@@ -136,7 +140,7 @@ class Sonata(nn.Module):
       for i in range(c.depths[s]):
         slot = i % NUM_ORDERS
         x = block_cls(c.channels[s], c.heads[s], rates[b], c.mlp_ratio, c.dtype, c.query_block,
-                      name=f"stage_{s}_block_{i}")(
+                      c.attention, name=f"stage_{s}_block_{i}")(
             x, valid, structure[f"neighbours_{s}"], structure[f"gather_{s}"][slot],
             structure[f"key_valid_{s}"][slot], structure[f"unpatch_{s}"][slot], deterministic)
         b += 1

@@ -53,7 +53,7 @@ class TrunkConfig:
   remat: str = "none"  # a key of REMAT_POLICIES
   dtype: jnp.dtype = jnp.float32  # matmul/attention compute dtype; norms and residuals f32
   query_block: int = 256  # CPU attention blocking (models/attention.py)
-  attention_impl: str | None = None  # jax.nn.dot_product_attention's implementation
+  attention: str = "auto"  # models/attention.py: the kernel follows the compile platform
   scan_unroll: int | bool = 1  # nn.scan unroll (True: straight-line code, e.g. for cost analysis)
 
   def __post_init__(self):
@@ -98,7 +98,7 @@ class BlockPair(nn.Module):
   @nn.compact
   def __call__(self, x: Array, mask: Array) -> tuple[Array, None]:
     c = self.config
-    block = lambda name: Block(c.block, c.query_block, c.dtype, c.attention_impl, name=name)
+    block = lambda name: Block(c.block, c.query_block, c.dtype, c.attention, name=name)
     x = jnp.where(mask[..., None], block("global")(x, mask), 0.0)
     b, _, d = x.shape
     image_end = self.views * self.patches

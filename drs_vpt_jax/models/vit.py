@@ -73,7 +73,7 @@ class Attention(nn.Module):
   heads: int
   query_block: int = 256
   dtype: jnp.dtype = jnp.float32
-  implementation: str | None = None  # jax.nn.dot_product_attention's, off CPU
+  implementation: str = "auto"  # models/attention.py
 
   @nn.compact
   def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
@@ -105,7 +105,7 @@ class Block(nn.Module):
   config: ViTConfig
   query_block: int = 256
   dtype: jnp.dtype = jnp.float32
-  implementation: str | None = None
+  implementation: str = "auto"
 
   @nn.compact
   def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
@@ -122,6 +122,7 @@ class DinoV2(nn.Module):
   """DINOv2 encoder. `frozen` stops gradients at its output (DRS-VPT keeps it fixed).
 
   query_block: queries per block of the CPU attention path (`models/attention.py`).
+  attention: the attention implementation (`models/attention.py`; "auto" follows the platform).
   dtype: compute dtype of the matmuls and attention (bf16 on accelerators, as MapAnything runs
   the encoder under autocast); params, LayerNorms and the residual stream stay float32.
   """
@@ -129,6 +130,7 @@ class DinoV2(nn.Module):
   frozen: bool = True
   query_block: int = 256
   dtype: jnp.dtype = jnp.float32
+  attention: str = "auto"
 
   @nn.compact
   def __call__(self, images: jax.Array, layers: Sequence[int] = ()
@@ -151,7 +153,7 @@ class DinoV2(nn.Module):
       x = jnp.concatenate([x[:, :1], jnp.broadcast_to(reg, (b, c.registers, c.width)), x[:, 1:]], 1)
     taps = {}
     for i in range(c.depth):
-      x = Block(c, self.query_block, self.dtype, name=f"blocks_{i}")(x)
+      x = Block(c, self.query_block, self.dtype, self.attention, name=f"blocks_{i}")(x)
       if i in layers:
         taps[i] = x[:, 1 + c.registers:].reshape(b, h, w, c.width)
     tokens = layer_norm("norm")(x)[:, 1 + c.registers:].reshape(b, h, w, c.width)

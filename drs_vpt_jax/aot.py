@@ -1,0 +1,244 @@
+r"""Compile the real programs for a TPU slice on this host, before renting it.
+
+  python -m drs_vpt_jax.aot --config configs/mix.py:full --topology v5e:2x4 [--search]
+      [--programs train,registrar] [--batch 1] [--remat dots_no_batch,full] [--json out.json]
+
+With libtpu installed (`pip install -e .[tpu]`), `jax.experimental.topologies` describes a TPU
+slice without the hardware, and XLA compiles for it on a CPU host (one process compiles the
+whole slice, multi-host slices included). Inputs are abstract (`jax.ShapeDtypeStruct` with
+shardings): no array of the model's size is allocated.
+  - train: `train.build_training`, the step `train.py` runs (the config's loss, AdamW by
+    parameter group, frozen encoder, the FSDP rules, donated state), on the config's mesh
+    over the slice, at `--batch` examples per device of the pipeline's shapes
+    (`pipeline.blank_batch`: views x image_hw, point_budget raw points, the Sonata caps);
+  - registrar: `Registrar`'s inference program (bf16) on one chip, at its point bucket.
+Per program: per-device argument / output / temp / code bytes against the chip's HBM, XLA's
+FLOPs (a loop body counts once: the trunk's scans and the Gauss-Newton iterations are loops),
+per-device bytes of params and optimizer state, the Pallas kernels in the HLO, compile time.
+`--search` doubles the per-device batch for each remat policy until a program does not fit.
+Prints a table and one JSON object; exits 1 if the first train program does not fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import time
+from typing import Any
+
+os.environ.setdefault("TPU_SKIP_MDS_QUERY", "1")  # no GCE metadata server off a TPU VM
+# Compiling needs no chip: several processes may load libtpu at once (no /tmp/libtpu_lockfile).
+os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
+
+from absl import app, flags  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec as P  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from drs_vpt_jax import parallel, train  # noqa: E402
+from drs_vpt_jax.data import pipeline  # noqa: E402
+from drs_vpt_jax.models import drs_vpt  # noqa: E402
+from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, worst_case_caps  # noqa: E402
+from drs_vpt_jax.registrar import POINT_BUCKETS, forward_fn, scan_shapes  # noqa: E402
+
+GIB = 2**30
+# HBM per chip (GiB) and TensorCores per chip; a topology device may be one core of a chip.
+CHIPS = {"v4": (32, 2), "v5e": (16, 1), "v5p": (95, 2), "v6e": (32, 1)}
+COUNTED_TFLOP_PER_EXAMPLE = 30.18  # `full` forward + backward, loop-free count (RESULTS.md)
+
+
+def topology(name: str) -> tuple[list, float]:
+  """(devices, HBM bytes per device) of a named TPU topology, e.g. "v5e:2x4"."""
+  from jax.experimental import topologies  # noqa: PLC0415
+  chip = name.split(":")[0]
+  if chip not in CHIPS:
+    raise ValueError(f"topology: unknown chip {chip!r} in {name!r}; expected one of "
+                     f"{sorted(CHIPS)}")
+  devices = topologies.get_topology_desc(platform="tpu", topology_name=name).devices
+  hbm, cores = CHIPS[chip]
+  return devices, hbm * GIB * getattr(devices[0], "num_cores", 1) / cores
+
+
+def _abstract(tree: Any, shardings: Any) -> Any:
+  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree,
+                      shardings)
+
+
+def _device_bytes(tree: Any) -> int:
+  """Bytes one device holds of abstract sharded arrays."""
+  return int(sum(math.prod(x.sharding.shard_shape(x.shape)) * x.dtype.itemsize
+                 for x in jax.tree.leaves(tree)))
+
+
+def analyse(compiled, hbm: float, seconds: float) -> dict:
+  """Memory (per device), FLOPs and Pallas kernels of a compiled program."""
+  mem = compiled.memory_analysis()
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, list) else cost
+  peak = (mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes
+          + mem.temp_size_in_bytes + mem.generated_code_size_in_bytes)
+  hlo = compiled.as_text()
+  kernels = sorted(set(re.findall(r"splash_mha_\w+|flash_attention\w*", hlo)))
+  return {"argument_gib": mem.argument_size_in_bytes / GIB,
+          "output_gib": mem.output_size_in_bytes / GIB, "alias_gib": mem.alias_size_in_bytes / GIB,
+          "temp_gib": mem.temp_size_in_bytes / GIB,
+          "code_gib": mem.generated_code_size_in_bytes / GIB, "peak_gib": peak / GIB,
+          "hbm_gib": hbm / GIB, "fits": bool(peak <= hbm),
+          "xla_tflop_per_device": float(cost.get("flops", 0.0)) / 1e12,
+          "tpu_custom_calls": hlo.count('custom_call_target="tpu_custom_call"'),
+          "pallas_kernels": kernels, "compile_s": seconds}
+
+
+def model_config_for(cfg, remat: str | None) -> drs_vpt.DRSVPTConfig:
+  config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
+  if remat is not None:
+    config = dataclasses.replace(config, trunk=dataclasses.replace(config.trunk, remat=remat))
+  return config
+
+
+def compile_train(cfg, devices: list, per_device_batch: int, views: int,
+                  remat: str | None = None):
+  """(compiled step, abstract sharded state, mesh, seconds): train.py's step for `devices`."""
+  model_config = model_config_for(cfg, remat)
+  mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, devices=devices)
+  params = jax.eval_shape(lambda: drs_vpt.init_params(model_config, jax.random.key(0)))
+  pipe, builder = train.pipeline_and_builder(cfg, model_config)
+  batch = pipeline.blank_batch(dataclasses.replace(pipe, batch_size=1), builder, views)
+  batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+      (per_device_batch * len(devices),) + np.shape(x)[1:], np.asarray(x).dtype,
+      sharding=parallel.batch_sharding(mesh)), batch)
+  state, shardings, step = train.build_training(cfg, model_config, mesh, params["params"])
+  state = _abstract(state, shardings)
+  start = time.perf_counter()
+  with jax.set_mesh(mesh):  # attention's shard_map needs the mesh while tracing
+    compiled = step.lower(state, batch).compile()
+  return compiled, state, mesh, time.perf_counter() - start
+
+
+def train_program(cfg, devices: list, hbm: float, per_device_batch: int, views: int,
+                  remat: str | None = None) -> dict:
+  """Compile train.py's step for `devices` at `per_device_batch`; its analysis."""
+  compiled, state, mesh, seconds = compile_train(cfg, devices, per_device_batch, views, remat)
+  counted = COUNTED_TFLOP_PER_EXAMPLE * per_device_batch if cfg.model.preset == "full" else None
+  return analyse(compiled, hbm, seconds) | {
+      "program": "train", "per_device_batch": per_device_batch,
+      "global_batch": per_device_batch * len(devices),
+      "remat": model_config_for(cfg, remat).trunk.remat, "mesh": dict(mesh.shape),
+      "params_gib_per_device": _device_bytes(state["params"]) / GIB,
+      "opt_state_gib_per_device": _device_bytes(state["opt_state"]) / GIB,
+      "params_gib_total": sum(x.size * x.dtype.itemsize
+                              for x in jax.tree.leaves(state["params"])) / GIB,
+      "counted_tflop_per_device": counted}
+
+
+def registrar_program(cfg, device, hbm: float, views: int, image_hw: tuple[int, int],
+                      points: int) -> dict:
+  """Compile the Registrar's bf16 inference program for one chip at `points`' bucket."""
+  config = model_config_for(cfg, None).with_compute_dtype(jnp.bfloat16)
+  bucket = next((b for b in POINT_BUCKETS if b >= points), POINT_BUCKETS[-1])
+  one = NamedSharding(jax.sharding.Mesh(np.array([device]), ("one",)), P())
+  params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
+  builder = ScanBuilder(config.num_point_tokens, config.token_order, cfg.data.grid_size,
+                        caps=worst_case_caps(bucket))
+  args = (params, jax.ShapeDtypeStruct((1, views) + tuple(image_hw) + (3,), jnp.uint8),
+          jax.ShapeDtypeStruct((1, views, 3, 3), jnp.float32),
+          jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), scan_shapes(builder)))
+  args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), args)
+  start = time.perf_counter()
+  compiled = forward_fn(drs_vpt.DRSVPT(config)).lower(*args).compile()
+  return analyse(compiled, hbm, time.perf_counter() - start) | {
+      "program": "registrar", "views": views, "image_hw": list(image_hw), "bucket": bucket,
+      "levels": config.pyramid.levels, "iterations_per_level": config.align.num_iters}
+
+
+def search(cfg, devices, hbm, views, policies: list[str], max_batch: int) -> list[dict]:
+  """For each remat policy: per-device batches 1, 2, 4, ... until one does not fit."""
+  rows = []
+  for remat in policies:
+    b = 1
+    while b <= max_batch:
+      row = train_program(cfg, devices, hbm, b, views, remat)
+      rows.append(row)
+      print(format_row(row), flush=True)
+      if not row["fits"]:
+        break
+      b *= 2
+  return rows
+
+
+def format_row(r: dict) -> str:
+  what = (f"train b={r['per_device_batch']} remat={r['remat']}" if r["program"] == "train"
+          else f"registrar {r['views']}x{r['image_hw'][0]}x{r['image_hw'][1]} +{r['bucket']}")
+  state = (f" params {r['params_gib_per_device']:.2f} opt {r['opt_state_gib_per_device']:.2f}"
+           if r["program"] == "train" else "")
+  return (f"{what:38s} arg {r['argument_gib']:6.2f} out {r['output_gib']:6.2f} temp "
+          f"{r['temp_gib']:6.2f} peak {r['peak_gib']:6.2f} / {r['hbm_gib']:5.1f} GiB "
+          f"{'fits' if r['fits'] else 'DOES NOT FIT':12s}{state} | {r['xla_tflop_per_device']:.2f}"
+          f" TFLOP/dev | kernels {r['tpu_custom_calls']} | {r['compile_s']:.0f} s")
+
+
+def main(argv):
+  del argv
+  f = flags.FLAGS
+  cfg = f.config
+  devices, hbm = topology(f.topology)
+  hosts = len({d.process_index for d in devices})
+  header = {"benchmark": "aot", "date": time.strftime("%Y-%m-%d"), "topology": f.topology,
+            "device_kind": devices[0].device_kind, "devices": len(devices), "hosts": hosts,
+            "config": cfg.variant, "jax": jax.__version__, "libtpu": _libtpu_version()}
+  print(f"{f.topology}: {len(devices)} x {devices[0].device_kind} on {hosts} host(s), "
+        f"{hbm / GIB:.1f} GiB HBM per device; config {cfg.variant}", flush=True)
+  programs, views = f.programs.split(","), f.views
+  rows = []
+  if "train" in programs:
+    if f.search:
+      rows += search(cfg, devices, hbm, views, f.remat.split(","), f.max_batch)
+    else:
+      rows.append(train_program(cfg, devices, hbm, f.batch, views))
+      print(format_row(rows[-1]), flush=True)
+  if "registrar" in programs:
+    hw = tuple(cfg.data.pipeline.image_hw)
+    rows.append(registrar_program(cfg, devices[0], hbm, views, hw, cfg.data.pipeline.point_budget))
+    print(format_row(rows[-1]), flush=True)
+  result = header | {"programs": rows}
+  fitting = [r for r in rows if r["program"] == "train" and r["fits"]]
+  if fitting:
+    best = max(fitting, key=lambda r: r["per_device_batch"])
+    result["largest_fitting_train"] = {k: best[k] for k in ("per_device_batch", "remat")}
+  text = json.dumps(result, indent=1)
+  print(text)
+  if f.json:
+    with open(f.json, "w") as fh:
+      fh.write(text + "\n")
+  train_rows = [r for r in rows if r["program"] == "train"]
+  if train_rows and not train_rows[0]["fits"]:
+    print(f"the train step does not fit {devices[0].device_kind} at per-device batch "
+          f"{train_rows[0]['per_device_batch']}", file=sys.stderr)
+    sys.exit(1)
+
+
+def _libtpu_version() -> str | None:
+  from importlib import metadata  # noqa: PLC0415
+  try:
+    return metadata.version("libtpu")
+  except metadata.PackageNotFoundError:
+    return None
+
+
+if __name__ == "__main__":
+  config_flags.DEFINE_config_file("config", "configs/mix.py:full", "Training config.")
+  flags.DEFINE_string("topology", "v5e:2x4", "TPU topology name, e.g. v5e:2x4, v5p:2x2x1.")
+  flags.DEFINE_string("programs", "train,registrar", "Comma-separated: train, registrar.")
+  flags.DEFINE_integer("batch", 1, "Per-device batch of the train step (without --search).")
+  flags.DEFINE_integer("views", 4, "Views per example.")
+  flags.DEFINE_bool("search", False, "Search the largest per-device batch per remat policy.")
+  flags.DEFINE_string("remat", "dots_no_batch,full", "Trunk remat policies for --search.")
+  flags.DEFINE_integer("max_batch", 16, "Largest per-device batch --search tries.")
+  flags.DEFINE_string("json", None, "Also write the JSON here.")
+  app.run(main)

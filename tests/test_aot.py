@@ -1,0 +1,58 @@
+"""Ahead-of-time compilation for a TPU slice from this CPU host (drs_vpt_jax.aot): the tiny
+preset's train step, as train.py builds it, on a v5e 2x2 mesh with FSDP rules."""
+
+import importlib.util
+import math
+import os
+import sys
+
+import jax
+import pytest
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("libtpu") is None,
+                                reason="libtpu is not installed (pip install -e .[tpu])")
+RULES = ((r"^trunk/pairs_.*kernel$", "fsdp"), (r"^encoder/blocks_.*kernel$", "fsdp"))
+
+
+def _config():
+  sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs"))
+  import mix
+  cfg = mix.get_config("synthetic")
+  cfg.data.pipeline.image_hw = (56, 70)
+  cfg.data.pipeline.point_budget = 600
+  cfg.mesh.fsdp, cfg.mesh.rules = 2, RULES
+  return cfg
+
+
+def _expected_shard(path: str, shape: tuple[int, ...]) -> tuple[int, ...]:
+  """A rule's param: its largest dimension divisible by fsdp = 2 is halved; others whole."""
+  import re
+  if not any(re.search(rx, path) for rx, _ in RULES):
+    return shape
+  for d in sorted(range(len(shape)), key=lambda d: -shape[d]):
+    if shape[d] % 2 == 0:
+      return shape[:d] + (shape[d] // 2,) + shape[d + 1:]
+  return shape
+
+
+def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits():
+  from drs_vpt_jax import aot
+  from drs_vpt_jax.optim import param_path
+  devices, hbm = aot.topology("v5e:2x2")
+  compiled, state, mesh, _ = aot.compile_train(_config(), devices, per_device_batch=1, views=1)
+  assert dict(mesh.shape) == {"data": 2, "fsdp": 2}
+  params_in = compiled.input_shardings[0][0]["params"]  # what the TPU executable takes
+  flat = jax.tree_util.tree_flatten_with_path(state["params"])[0]
+  sharded = 0
+  for (path, leaf), sharding in zip(flat, jax.tree.leaves(params_in)):
+    want = _expected_shard(param_path(path), leaf.shape)
+    assert sharding.shard_shape(leaf.shape) == want, param_path(path)
+    sharded += want != leaf.shape
+  assert sharded >= 8  # the trunk's scanned kernels and the encoder's
+  # Adam's moments follow their params: the per-device optimizer state shrinks with them.
+  full = sum(math.prod(x.shape) for x in jax.tree.leaves(state["opt_state"]))
+  local = sum(math.prod(x.sharding.shard_shape(x.shape)) for x in jax.tree.leaves(state["opt_state"]))
+  assert local < 0.8 * full
+  row = aot.analyse(compiled, hbm, 0.0)
+  assert row["fits"] and 0 < row["peak_gib"] < row["hbm_gib"]
+  assert row["tpu_custom_calls"] > 0 and row["pallas_kernels"]  # the splash kernel is in it
