@@ -27,7 +27,8 @@ def _base() -> ml_collections.ConfigDict:
       sources={}, weights={},
       pipeline=dict(batch_size=1, image_hw=(392, 518), point_budget=50_000, voxel=None,
                     perturbation="wide_baseline", max_translation=10.0, max_yaw_deg=180.0,
-                    random_crop=True, num_workers=4, skip_bad=True),
+                    random_crop=True, num_workers=4, skip_bad=True,
+                    stage_ratios=config_dict.placeholder(tuple)),
       grid_size=config_dict.placeholder(float))  # None: adaptive (5 mm - 10 cm)
   c.eval = dict(sources={}, every=5000, batches=50, batch_size=1)
   c.optim = dict(lr=2e-4, warmup_steps=2000, total_steps=200_000, min_lr_ratio=1e-3,
@@ -59,6 +60,9 @@ def _full(c: ml_collections.ConfigDict) -> None:
   }
   c.data.weights = {"kitti": 3.0, "nuscenes": 3.0, "sevenscenes": 1.0, "synthetic": 1.0}
   c.data.pipeline.batch_size = 2  # per host
+  # Sonata's stage caps at the measured LiDAR bounds (prepare.LIDAR_STAGE_RATIOS): 65,536 rows
+  # at every stage would hold 3.5x more rows than any shared KITTI sweep pools to.
+  c.data.pipeline.stage_ratios = (1.0, 1.0, 0.5, 0.25, 0.125)
   c.mesh = dict(data=-1, fsdp=8, rules=((r"^trunk/pairs_.*kernel$", "fsdp"),
                                         (r"^encoder/blocks_.*kernel$", "fsdp"),
                                         (r"^sonata/.*kernel$", "fsdp")))

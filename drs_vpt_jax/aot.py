@@ -102,31 +102,67 @@ def model_config_for(cfg, remat: str | None) -> drs_vpt.DRSVPTConfig:
   return config
 
 
-def compile_train(cfg, devices: list, per_device_batch: int, views: int,
-                  remat: str | None = None):
-  """(compiled step, abstract sharded state, mesh, seconds): train.py's step for `devices`."""
+def _training(cfg, devices: list, remat: str | None):
   model_config = model_config_for(cfg, remat)
   mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, devices=devices)
   params = jax.eval_shape(lambda: drs_vpt.init_params(model_config, jax.random.key(0)))
+  state, shardings, step = train.build_training(cfg, model_config, mesh, params["params"])
+  return model_config, mesh, _abstract(state, shardings), step
+
+
+def abstract_train_state(cfg, devices: list, remat: str | None = None):
+  """(abstract sharded train state, mesh) without compiling."""
+  _, mesh, state, _ = _training(cfg, devices, remat)
+  return state, mesh
+
+
+def compile_train(cfg, devices: list, per_device_batch: int, views: int,
+                  remat: str | None = None):
+  """(compiled step, abstract sharded state, mesh): train.py's step for `devices`."""
+  model_config, mesh, state, step = _training(cfg, devices, remat)
   pipe, builder = train.pipeline_and_builder(cfg, model_config)
   batch = pipeline.blank_batch(dataclasses.replace(pipe, batch_size=1), builder, views)
   batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
       (per_device_batch * len(devices),) + np.shape(x)[1:], np.asarray(x).dtype,
       sharding=parallel.batch_sharding(mesh)), batch)
-  state, shardings, step = train.build_training(cfg, model_config, mesh, params["params"])
-  state = _abstract(state, shardings)
-  start = time.perf_counter()
   with jax.set_mesh(mesh):  # attention's shard_map needs the mesh while tracing
-    compiled = step.lower(state, batch).compile()
-  return compiled, state, mesh, time.perf_counter() - start
+    return step.lower(state, batch).compile(), state, mesh
+
+
+def analyse_or_refusal(compile_fn, hbm: float) -> dict:
+  """analyse(compile_fn()), or where XLA refuses the program for the chip's HBM (its own
+  check at compile time) what it needs."""
+  start = time.perf_counter()
+  try:
+    compiled = compile_fn()
+  except jax.errors.JaxRuntimeError as e:
+    if "RESOURCE_EXHAUSTED" not in str(e):
+      raise
+    return out_of_memory(e, hbm, time.perf_counter() - start)
+  return analyse(compiled, hbm, time.perf_counter() - start)
+
+
+def out_of_memory(error: Exception, hbm: float, seconds: float) -> dict:
+  """The analysis row of a program XLA refused for the chip's HBM."""
+  text = str(error)
+  found = re.search(r"HLO temporaries \(([\d.]+)([GM])\) exceeds available HBM \(([\d.]+)([GM])", text)
+  gib = lambda v, u: float(v) / (1 if u == "G" else 1024)
+  row = {"fits": False, "hbm_gib": hbm / GIB, "compile_s": seconds,
+         "error": text.splitlines()[0][:300]}
+  if found:
+    row |= {"temp_gib": gib(*found.group(1, 2)), "available_gib": gib(*found.group(3, 4))}
+  return row
 
 
 def train_program(cfg, devices: list, hbm: float, per_device_batch: int, views: int,
                   remat: str | None = None) -> dict:
-  """Compile train.py's step for `devices` at `per_device_batch`; its analysis."""
-  compiled, state, mesh, seconds = compile_train(cfg, devices, per_device_batch, views, remat)
+  """Compile train.py's step for `devices` at `per_device_batch`; its analysis (or, where XLA
+  finds it does not fit the chip, what it needs)."""
+  analysis = analyse_or_refusal(
+      lambda: compile_train(cfg, devices, per_device_batch, views, remat)[0], hbm)
+  state, mesh = abstract_train_state(cfg, devices, remat)
   counted = COUNTED_TFLOP_PER_EXAMPLE * per_device_batch if cfg.model.preset == "full" else None
-  return analyse(compiled, hbm, seconds) | {
+  return analysis | {
       "program": "train", "per_device_batch": per_device_batch,
       "global_batch": per_device_batch * len(devices),
       "remat": model_config_for(cfg, remat).trunk.remat, "mesh": dict(mesh.shape),
@@ -150,9 +186,8 @@ def registrar_program(cfg, device, hbm: float, views: int, image_hw: tuple[int, 
           jax.ShapeDtypeStruct((1, views, 3, 3), jnp.float32),
           jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), scan_shapes(builder)))
   args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), args)
-  start = time.perf_counter()
-  compiled = forward_fn(drs_vpt.DRSVPT(config)).lower(*args).compile()
-  return analyse(compiled, hbm, time.perf_counter() - start) | {
+  compile_fn = lambda: forward_fn(drs_vpt.DRSVPT(config)).lower(*args).compile()
+  return analyse_or_refusal(compile_fn, hbm) | {
       "program": "registrar", "views": views, "image_hw": list(image_hw), "bucket": bucket,
       "levels": config.pyramid.levels, "iterations_per_level": config.align.num_iters}
 
@@ -172,15 +207,24 @@ def search(cfg, devices, hbm, views, policies: list[str], max_batch: int) -> lis
   return rows
 
 
+COLUMNS = (("argument_gib", "arg GiB"), ("output_gib", "out GiB"), ("temp_gib", "temp GiB"),
+           ("peak_gib", "peak GiB"), ("hbm_gib", "HBM GiB"), ("params_gib_per_device", "params"),
+           ("opt_state_gib_per_device", "opt"), ("xla_tflop_per_device", "TFLOP/dev"),
+           ("tpu_custom_calls", "kernels"), ("compile_s", "compile s"))
+
+
+def table_header() -> str:
+  return f"{'program':34s} {'fits':>5s} " + " ".join(f"{h:>9s}" for _, h in COLUMNS)
+
+
 def format_row(r: dict) -> str:
+  """One table line; a value XLA did not report (a refused program) shows as '-'."""
   what = (f"train b={r['per_device_batch']} remat={r['remat']}" if r["program"] == "train"
           else f"registrar {r['views']}x{r['image_hw'][0]}x{r['image_hw'][1]} +{r['bucket']}")
-  state = (f" params {r['params_gib_per_device']:.2f} opt {r['opt_state_gib_per_device']:.2f}"
-           if r["program"] == "train" else "")
-  return (f"{what:38s} arg {r['argument_gib']:6.2f} out {r['output_gib']:6.2f} temp "
-          f"{r['temp_gib']:6.2f} peak {r['peak_gib']:6.2f} / {r['hbm_gib']:5.1f} GiB "
-          f"{'fits' if r['fits'] else 'DOES NOT FIT':12s}{state} | {r['xla_tflop_per_device']:.2f}"
-          f" TFLOP/dev | kernels {r['tpu_custom_calls']} | {r['compile_s']:.0f} s")
+  cell = lambda v: f"{'-':>9s}" if v is None else (f"{v:9d}" if isinstance(v, int)
+                                                   else f"{v:9.2f}")
+  return (f"{what:34s} {'yes' if r['fits'] else 'NO':>5s} "
+          + " ".join(cell(r.get(k)) for k, _ in COLUMNS))
 
 
 def main(argv):
@@ -196,6 +240,7 @@ def main(argv):
         f"{hbm / GIB:.1f} GiB HBM per device; config {cfg.variant}", flush=True)
   programs, views = f.programs.split(","), f.views
   rows = []
+  print(table_header(), flush=True)
   if "train" in programs:
     if f.search:
       rows += search(cfg, devices, hbm, views, f.remat.split(","), f.max_batch)

@@ -52,7 +52,8 @@ def pipeline_and_builder(cfg, model_config: drs_vpt.DRSVPTConfig
   (`worst_case_caps(point_budget)`: every batch has one shape, the step compiles once)."""
   pipe = replace_nested(pipeline.PipelineConfig(batch_size=1), cfg.data.pipeline)
   return pipe, ScanBuilder(model_config.num_point_tokens, model_config.token_order,
-                           cfg.data.grid_size, caps=worst_case_caps(pipe.point_budget))
+                           cfg.data.grid_size,
+                           caps=worst_case_caps(pipe.point_budget, stage_ratios=pipe.stage_ratios))
 
 
 def build_pipelines(cfg, model_config: drs_vpt.DRSVPTConfig, shard_index: int | None = None,

@@ -39,7 +39,7 @@ def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits():
   from drs_vpt_jax import aot
   from drs_vpt_jax.optim import param_path
   devices, hbm = aot.topology("v5e:2x2")
-  compiled, state, mesh, _ = aot.compile_train(_config(), devices, per_device_batch=1, views=1)
+  compiled, state, mesh = aot.compile_train(_config(), devices, per_device_batch=1, views=1)
   assert dict(mesh.shape) == {"data": 2, "fsdp": 2}
   params_in = compiled.input_shardings[0][0]["params"]  # what the TPU executable takes
   flat = jax.tree_util.tree_flatten_with_path(state["params"])[0]
@@ -49,10 +49,11 @@ def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits():
     assert sharding.shard_shape(leaf.shape) == want, param_path(path)
     sharded += want != leaf.shape
   assert sharded >= 8  # the trunk's scanned kernels and the encoder's
-  # Adam's moments follow their params: the per-device optimizer state shrinks with them.
-  full = sum(math.prod(x.shape) for x in jax.tree.leaves(state["opt_state"]))
-  local = sum(math.prod(x.sharding.shard_shape(x.shape)) for x in jax.tree.leaves(state["opt_state"]))
-  assert local < 0.8 * full
+  # Adam's two moments follow their params (every param trains in this config): per device,
+  # the optimizer state holds exactly twice the params' elements, plus scalar counters.
+  local = lambda tree: sum(math.prod(x.sharding.shard_shape(x.shape))
+                           for x in jax.tree.leaves(tree) if x.ndim)
+  assert local(state["opt_state"]) == 2 * local(state["params"])
   row = aot.analyse(compiled, hbm, 0.0)
   assert row["fits"] and 0 < row["peak_gib"] < row["hbm_gib"]
   assert row["tpu_custom_calls"] > 0 and row["pallas_kernels"]  # the splash kernel is in it

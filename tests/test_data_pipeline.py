@@ -99,3 +99,15 @@ def test_worker_processes_give_the_same_batches():
   want = _batches(iter(_pipe(config)), 2)
   got = _batches(iter(_pipe(dataclasses.replace(config, num_workers=1))), 2)
   assert all(_same(x, y) for x, y in zip(want, got))
+
+
+def test_blank_batch_has_the_shapes_and_dtypes_of_real_batches():
+  """What ahead-of-time compilation feeds the train step (drs_vpt_jax.aot) is what the pipeline
+  gives at fixed caps: every key, shape and dtype, scan structure included."""
+  builder = dataclasses.replace(BUILDER, caps=(2048, 2048, 1024, 512, 256))
+  real = next(iter(pipeline.build_pipeline({"a": Flaky(4)}, None, CONFIG, builder)))
+  blank = pipeline.blank_batch(CONFIG, builder, views=SCENES.num_views)
+  flat = lambda d: {k: v for k, v in d.items() if k != "scan"} | {
+      f"scan/{k}": v for k, v in d["scan"].items()}
+  shapes = lambda d: {k: (np.shape(v), np.asarray(v).dtype) for k, v in flat(d).items()}
+  assert shapes(blank) == shapes(real)

@@ -202,3 +202,18 @@ def test_bf16_compute_stays_finite(params):
   ref, _ = _apply(params, _feat(s, 1024), padded)
   assert out.dtype == jnp.float32 and np.isfinite(np.asarray(out)).all()
   assert np.abs(np.asarray(out) - np.asarray(ref)).max() < 0.1 * np.abs(np.asarray(ref)).max()
+
+
+def test_submanifold_conv_per_offset_equals_one_matmul():
+  """The accelerator form of the xCPE conv (27 gathers and matmuls) equals the CPU form (one
+  [N, 27C] gather and matmul), missing neighbours included; fp32, tolerance 1e-5 (summation
+  order only)."""
+  from drs_vpt_jax.models.ptv3 import _conv_as_one_matmul, _conv_per_offset
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(50, 6)), jnp.float32)
+  neighbours = jnp.asarray(rng.integers(0, 51, size=(50, 27)), jnp.int32)  # 50: no neighbour
+  kernel = jnp.asarray(rng.normal(size=(27 * 6, 5)), jnp.float32)
+  bias = jnp.asarray(rng.normal(size=5), jnp.float32)
+  np.testing.assert_allclose(np.asarray(_conv_per_offset(x, neighbours, kernel, bias)),
+                             np.asarray(_conv_as_one_matmul(x, neighbours, kernel, bias)),
+                             rtol=1e-5, atol=1e-5)

@@ -197,3 +197,18 @@ def test_sonata_features_and_normals():
   np.testing.assert_allclose(feat[:, 2], 0.0, atol=1e-7)  # z minimum shifted to 0
   with pytest.raises(ValueError, match="scene scale is zero"):
     features.scene_scale(np.ones((4, 3)))
+
+
+def test_stage_ratios_bound_the_caps_and_overflowing_clouds_are_thinned():
+  from drs_vpt_jax.models.ptv3_host.prepare import LIDAR_STAGE_RATIOS, ScanBuilder, worst_case_caps
+  assert worst_case_caps(50_000) == (65536,) * 5
+  assert worst_case_caps(50_000, stage_ratios=LIDAR_STAGE_RATIOS) == (65536, 65536, 32768,
+                                                                       16384, 8192)
+  with pytest.raises(ValueError, match="stage_ratios"):
+    worst_case_caps(1000, stage_ratios=(1.0, 0.5))
+  # A cloud whose deep stages overflow tight caps is thinned until every stage fits.
+  points = np.random.default_rng(0).uniform(0, 20, (3000, 3))  # sparse: pooling keeps most
+  caps = (4096, 1024, 256, 64, 16)
+  built = ScanBuilder(num_tokens=16, grid_size=0.05, caps=caps).build(points)
+  assert all(s.size <= c for s, c in zip(built.cloud.stages, caps))
+  assert len(built.cloud.sample.inverse) < 3000

@@ -20,6 +20,7 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align.residuals import NormalEquations, linearize, normal_equations
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.align.solver import damped_step
+from drs_vpt_jax.utils.platform import by_platform
 
 Array = jax.Array
 
@@ -40,7 +41,7 @@ class AlignConfig:
   detach_between_levels: bool = True
   remat: bool = False  # jax.checkpoint each iteration (memory for backward)
   # Points per block when accumulating the normal equations (cache blocking). None: by the
-  # platform compiled for (lax.platform_dependent): 1024 on CPU (linear in N; 1.8x faster at
+  # platform compiled for (utils.platform.by_platform): 1024 on CPU (linear in N; 1.8x faster at
   # N = 50k, measured), one block on GPU/TPU (points padded to a multiple of 1024 either way).
   chunk_size: int | None = None
   # Batch elements solved with jax.vmap ("vmap") or one after another with lax.map ("map").
@@ -92,7 +93,7 @@ def accumulate_normal_equations(T: Array, points: Array, level: PyramidLevel, K:
   chunk = config.points_per_chunk(points.shape[0])
   points, level = pad_points(points, level, chunk)
   if config.chunk_size is None:
-    return jax.lax.platform_dependent(
+    return by_platform(
         T, points, level, K, cpu=functools.partial(_summed_blocks, chunk=chunk, config=config),
         default=functools.partial(_summed_blocks, chunk=points.shape[0], config=config))
   return _summed_blocks(T, points, level, K, chunk, config)

@@ -46,6 +46,9 @@ class PipelineConfig:
   batch_size: int  # per host
   image_hw: tuple[int, int] = (224, 294)  # every sample is resized and cropped to this
   point_budget: int = 20_000  # raw points kept per scan (after `voxel`), padded with a mask
+  # Sonata's fixed per-stage caps as fractions of point_budget; None: every stage can hold the
+  # whole budget (models/ptv3_host/prepare.worst_case_caps).
+  stage_ratios: tuple[float, ...] | None = None
   voxel: float | None = None  # a fixed voxel before the budget (e.g. 0.1 m for KITTI)
   perturbation: str = "wide_baseline"  # "none" | "wide_baseline" | "so3"
   max_translation: float = 10.0  # metres, for the perturbation

@@ -5,9 +5,9 @@ key mask [B, S] marks real (True) vs padded (False) keys. A query whose keys are
 a finite, unspecified row (every caller zeroes such rows).
 
 Implementations (`implementation=`):
-  - "auto" (the default): `jax.lax.platform_dependent` stages one branch per platform and only
-    the branch of the platform being lowered for is compiled, so a CPU host compiling for a TPU
-    topology gets the TPU kernel (`jax.default_backend()` would say "cpu" there):
+  - "auto" (the default): the branch of the platform compiled for (`utils.platform.by_platform`:
+    the mesh's devices while tracing, else `lax.platform_dependent` at lowering), so a CPU
+    host compiling for a TPU topology gets the TPU kernel:
       tpu:   "splash", else "xla" where the batch does not divide over the mesh;
       cuda:  "cudnn" for bf16/fp16 inputs with head_dim <= 128 where cuDNN is present, else "xla";
       cpu:   "blocked" when there are more than `query_block` queries, else "xla";
@@ -33,6 +33,8 @@ import math
 import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
+
+from drs_vpt_jax.utils.platform import by_platform
 
 Array = jax.Array
 IMPLEMENTATIONS = ("auto", "xla", "cudnn", "splash", "blocked")
@@ -154,7 +156,6 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_mask: Array | None =
   cpu = (functools.partial(_blocked, block=query_block) if q.shape[1] > query_block else _xla)
   splash = lambda *a: _on_mesh(splash_attention, *a, batch_sharded=batch_sharded)
   if implementation == "auto":
-    return jax.lax.platform_dependent(q, k, v, key_mask, cpu=cpu, tpu=splash, cuda=_cuda_auto,
-                                      default=_xla)
+    return by_platform(q, k, v, key_mask, cpu=cpu, tpu=splash, cuda=_cuda_auto, default=_xla)
   chosen = {"xla": _xla, "cudnn": _cudnn, "splash": splash, "blocked": cpu}[implementation]
   return chosen(q, k, v, key_mask)

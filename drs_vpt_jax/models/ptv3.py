@@ -3,7 +3,7 @@
 The device does dense math only; every index comes from `ptv3_host.structure.pad_structure`
 (int32, static shapes, zero-row sentinels). One cloud per call (vmap for batches). Per stage:
 grid pooling (stage > 0), then blocks of
-  x += LN(Dense(SubMConv3x3x3(x)))                       xCPE: one [N, 27C] gather + matmul
+  x += LN(Dense(SubMConv3x3x3(x)))                       xCPE (SubmConv)
   x += DropPath(Proj(PatchAttention(LN1(x))))            serialized patches of 1024, order i % 4
   x += DropPath(MLP(LN2(x)))                             4x, exact GELU
 with LayerNorm eps 1e-5 everywhere (Sonata's). Padded rows are set to exactly zero after the
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax.models.attention import dot_product_attention
+from drs_vpt_jax.utils.platform import by_platform
 
 Array = jax.Array
 NUM_ORDERS = 4
@@ -69,6 +70,44 @@ class DropPath(nn.Module):
     return jnp.where(keep, x / (1.0 - self.rate), 0.0)
 
 
+def _conv_as_one_matmul(x: Array, neighbours: Array, kernel: Array, bias: Array) -> Array:
+  """[N, 27C] neighbour columns (zero row for missing neighbours) times [27C, C_out]."""
+  cols = _with_zero_row(x)[neighbours].reshape(x.shape[0], -1)
+  return jnp.dot(cols, kernel) + bias
+
+
+def _conv_per_offset(x: Array, neighbours: Array, kernel: Array, bias: Array) -> Array:
+  """The same sum, offset by offset: 27 [N, C] gathers and matmuls into one accumulator."""
+  rows = _with_zero_row(x)
+  weights = kernel.reshape(neighbours.shape[1], x.shape[1], -1)
+  acc = jnp.zeros((x.shape[0], kernel.shape[1]), jnp.float32)
+  for k in range(neighbours.shape[1]):
+    acc = acc + jnp.dot(rows[neighbours[:, k]], weights[k], preferred_element_type=jnp.float32)
+  return (acc + bias).astype(x.dtype)
+
+
+class SubmConv(nn.Module):
+  """Submanifold 3x3x3 convolution over the host-built 27-neighbour table (Sonata's xCPE conv).
+
+  Params as nn.Dense over the [N, 27C] neighbour columns (kernel [27C, C_out], row k*C + c is
+  offset k, channel c; upstream's spconv weights convert to it). On CPUs one gather and one
+  matmul (fastest there); on accelerators 27 gathers and matmuls into one accumulator
+  (`utils.platform.by_platform`), which never materialises the [N, 27C] operand: at 65,536
+  voxels and 384 channels that is 1.3 GiB in bf16 per block, which kept the `full` train step
+  from fitting a 16 GiB TPU v5e.
+  """
+  features: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: Array, neighbours: Array) -> Array:
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (neighbours.shape[1] * x.shape[1], self.features))
+    bias = self.param("bias", nn.initializers.zeros, (self.features,))
+    args = (x.astype(self.dtype), neighbours, kernel.astype(self.dtype), bias.astype(self.dtype))
+    return by_platform(*args, cpu=_conv_as_one_matmul, default=_conv_per_offset)
+
+
 class Block(nn.Module):
   channels: int
   heads: int
@@ -83,9 +122,8 @@ class Block(nn.Module):
                key_valid: Array, unpatch: Array, deterministic: bool = True) -> Array:
     c = self.channels
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, name=name)
-    # xCPE: submanifold 3x3x3 conv as one gather to [N, 27C] and a matmul.
-    cols = _with_zero_row(x)[neighbours].reshape(x.shape[0], 27 * c)
-    x = x + _ln("cpe_norm")(dense(c, "cpe_linear")(dense(c, "cpe_conv")(cols)))
+    x = x + _ln("cpe_norm")(dense(c, "cpe_linear")(
+        SubmConv(c, self.dtype, name="cpe_conv")(x, neighbours)))
     # Serialized patch attention.
     qkv = dense(3 * c, "qkv")(_ln("norm1")(x))
     p, k = gather.shape

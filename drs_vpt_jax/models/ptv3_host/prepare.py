@@ -93,10 +93,22 @@ def prepare_batch(points: list[np.ndarray], *, num_tokens: int, token_order: str
   return st.stack_padded([pad_scan(b, caps, num_tokens, token_order) for b in built])
 
 
-def worst_case_caps(max_points: int, num_stages: int = st.NUM_STAGES) -> tuple[int, ...]:
+# Stage sizes over raw points measured on the six shared KITTI sweeps at 50k points and the
+# adaptive grid (at most .78 / .53 / .27 / .12 / .05), and on a KITTI sweep at 1.9 cm (.83 / .55
+# / .28 / .12 of level 0); dense depth maps pool about 4x per stage. These bounds hold all of
+# them; ScanBuilder thins the rare cloud that overflows.
+LIDAR_STAGE_RATIOS = (1.0, 1.0, 0.5, 0.25, 0.125)
+
+
+def worst_case_caps(max_points: int, num_stages: int = st.NUM_STAGES,
+                    stage_ratios: tuple[float, ...] | None = None) -> tuple[int, ...]:
   """Caps that hold any cloud of at most max_points raw points at every stage (pooling never
-  adds points): one static shape for a whole pipeline."""
-  return (st.stage_cap(max_points),) * num_stages
+  adds points): one static shape for a whole pipeline. stage_ratios bound stage s at
+  ratio * max_points instead (e.g. LIDAR_STAGE_RATIOS: 3.5x fewer Sonata rows at 50k points)."""
+  ratios = stage_ratios or (1.0,) * num_stages
+  if len(ratios) != num_stages or not all(0 < r <= 1 for r in ratios):
+    raise ValueError(f"stage_ratios: expected {num_stages} ratios in (0, 1], got {ratios}")
+  return tuple(st.stage_cap(max(1, int(np.ceil(r * max_points)))) for r in ratios)
 
 
 @dataclasses.dataclass(frozen=True)
