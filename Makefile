@@ -1,4 +1,5 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
+# make test-fast  the same without the slow tests (training subprocesses, TPU compile): the edit loop
 # make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~10 min)
 PYTHON ?= python3
 VENV ?= .venv
@@ -8,7 +9,7 @@ STAMP := $(VENV)/.installed
 # torch extra from pulling a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install test train demo bench clean
+.PHONY: install test test-fast train demo bench clean
 
 install: $(STAMP)
 
@@ -23,6 +24,9 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m pytest -n 2 --dist worksteal --durations=10 tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+
+test-fast: $(STAMP)
+	JAX_PLATFORMS=cpu $(PY) -m pytest -n 2 --dist worksteal -m "not slow" tests
 
 train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \

@@ -12,9 +12,14 @@ shardings): no array of the model's size is allocated.
     over the slice, at `--batch` examples per device of the pipeline's shapes
     (`pipeline.blank_batch`: views x image_hw, point_budget raw points, the Sonata caps);
   - registrar: `Registrar`'s inference program (bf16) on one chip, at its point bucket.
-Per program: per-device argument / output / temp / code bytes against the chip's HBM, XLA's
-FLOPs (a loop body counts once: the trunk's scans and the Gauss-Newton iterations are loops),
-per-device bytes of params and optimizer state, the Pallas kernels in the HLO, compile time.
+Each program compiles in a child process (utils/isolated.py) with XLA dumping its buffer
+assignment: the HBM the program is assigned, which XLA checks against the chip before code
+generation. Code generation of the `full` train step needs more than the 24 GiB of host memory
+of the development VM; the child is then stopped and the row still says whether the program
+fits ("assigned"), with "executable: not built". Where the executable is built: per-device
+argument / output / temp / code bytes ("peak" = their sum less aliased), XLA's FLOPs (a loop
+body counts once: the trunk's scans and the Gauss-Newton iterations are loops), the Pallas
+kernels in the HLO, compile time. Always: per-device bytes of params and optimizer state.
 `--search` doubles the per-device batch for each remat policy until a program does not fit.
 Prints a table and one JSON object; exits 1 if the first train program does not fit.
 """
@@ -27,6 +32,7 @@ import math
 import os
 import re
 import sys
+import tempfile
 import time
 from typing import Any
 
@@ -46,6 +52,7 @@ from drs_vpt_jax.data import pipeline  # noqa: E402
 from drs_vpt_jax.models import drs_vpt  # noqa: E402
 from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, worst_case_caps  # noqa: E402
 from drs_vpt_jax.registrar import POINT_BUCKETS, forward_fn, scan_shapes  # noqa: E402
+from drs_vpt_jax.utils import isolated  # noqa: E402
 
 GIB = 2**30
 # HBM per chip (GiB) and TensorCores per chip; a topology device may be one core of a chip.
@@ -110,21 +117,19 @@ def _training(cfg, devices: list, remat: str | None):
   return model_config, mesh, _abstract(state, shardings), step
 
 
-def abstract_train_state(cfg, devices: list, remat: str | None = None):
-  """(abstract sharded train state, mesh) without compiling."""
-  _, mesh, state, _ = _training(cfg, devices, remat)
-  return state, mesh
+def _abstract_batch(cfg, model_config, mesh, per_device_batch: int, views: int) -> dict:
+  pipe, builder = train.pipeline_and_builder(cfg, model_config)
+  batch = pipeline.blank_batch(dataclasses.replace(pipe, batch_size=1), builder, views)
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+      (per_device_batch * mesh.size,) + np.shape(x)[1:], np.asarray(x).dtype,
+      sharding=parallel.batch_sharding(mesh)), batch)
 
 
 def compile_train(cfg, devices: list, per_device_batch: int, views: int,
                   remat: str | None = None):
   """(compiled step, abstract sharded state, mesh): train.py's step for `devices`."""
   model_config, mesh, state, step = _training(cfg, devices, remat)
-  pipe, builder = train.pipeline_and_builder(cfg, model_config)
-  batch = pipeline.blank_batch(dataclasses.replace(pipe, batch_size=1), builder, views)
-  batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
-      (per_device_batch * len(devices),) + np.shape(x)[1:], np.asarray(x).dtype,
-      sharding=parallel.batch_sharding(mesh)), batch)
+  batch = _abstract_batch(cfg, model_config, mesh, per_device_batch, views)
   with jax.set_mesh(mesh):  # attention's shard_map needs the mesh while tracing
     return step.lower(state, batch).compile(), state, mesh
 
@@ -139,7 +144,7 @@ def analyse_or_refusal(compile_fn, hbm: float) -> dict:
     if "RESOURCE_EXHAUSTED" not in str(e):
       raise
     return out_of_memory(e, hbm, time.perf_counter() - start)
-  return analyse(compiled, hbm, time.perf_counter() - start)
+  return analyse(compiled, hbm, time.perf_counter() - start) | {"executable": "built"}
 
 
 def out_of_memory(error: Exception, hbm: float, seconds: float) -> dict:
@@ -148,57 +153,89 @@ def out_of_memory(error: Exception, hbm: float, seconds: float) -> dict:
   found = re.search(r"HLO temporaries \(([\d.]+)([GM])\) exceeds available HBM \(([\d.]+)([GM])", text)
   gib = lambda v, u: float(v) / (1 if u == "G" else 1024)
   row = {"fits": False, "hbm_gib": hbm / GIB, "compile_s": seconds,
-         "error": text.splitlines()[0][:300]}
+         "executable": "refused: " + text.splitlines()[0][:300]}
   if found:
     row |= {"temp_gib": gib(*found.group(1, 2)), "available_gib": gib(*found.group(3, 4))}
   return row
 
 
-def train_program(cfg, devices: list, hbm: float, per_device_batch: int, views: int,
-                  remat: str | None = None) -> dict:
-  """Compile train.py's step for `devices` at `per_device_batch`; its analysis (or, where XLA
-  finds it does not fit the chip, what it needs)."""
-  analysis = analyse_or_refusal(
-      lambda: compile_train(cfg, devices, per_device_batch, views, remat)[0], hbm)
-  state, mesh = abstract_train_state(cfg, devices, remat)
-  counted = COUNTED_TFLOP_PER_EXAMPLE * per_device_batch if cfg.model.preset == "full" else None
-  return analysis | {
-      "program": "train", "per_device_batch": per_device_batch,
-      "global_batch": per_device_batch * len(devices),
-      "remat": model_config_for(cfg, remat).trunk.remat, "mesh": dict(mesh.shape),
-      "params_gib_per_device": _device_bytes(state["params"]) / GIB,
-      "opt_state_gib_per_device": _device_bytes(state["opt_state"]) / GIB,
-      "params_gib_total": sum(x.size * x.dtype.itemsize
-                              for x in jax.tree.leaves(state["params"])) / GIB,
-      "counted_tflop_per_device": counted}
+def _state_sizes(state: dict, mesh) -> dict:
+  return {"mesh": dict(mesh.shape), "params_gib_per_device": _device_bytes(state["params"]) / GIB,
+          "opt_state_gib_per_device": _device_bytes(state["opt_state"]) / GIB,
+          "params_gib_total": sum(x.size * x.dtype.itemsize
+                                  for x in jax.tree.leaves(state["params"])) / GIB}
 
 
-def registrar_program(cfg, device, hbm: float, views: int, image_hw: tuple[int, int],
-                      points: int) -> dict:
-  """Compile the Registrar's bf16 inference program for one chip at `points`' bucket."""
+def _train_child(report, cfg, topology_name: str, per_device_batch: int, views: int,
+                 remat: str | None) -> None:
+  devices, hbm = topology(topology_name)
+  model_config, mesh, state, step = _training(cfg, devices, remat)
+  report(_state_sizes(state, mesh) | {"hbm_gib": hbm / GIB})
+  batch = _abstract_batch(cfg, model_config, mesh, per_device_batch, views)
+
+  def compile_fn():
+    with jax.set_mesh(mesh):
+      lowered = step.lower(state, batch)
+    report({"lowered": True})
+    return lowered.compile()
+
+  report(analyse_or_refusal(compile_fn, hbm))
+
+
+def _registrar_child(report, cfg, topology_name: str, views: int) -> None:
+  devices, hbm = topology(topology_name)
   config = model_config_for(cfg, None).with_compute_dtype(jnp.bfloat16)
+  points = cfg.data.pipeline.point_budget
   bucket = next((b for b in POINT_BUCKETS if b >= points), POINT_BUCKETS[-1])
-  one = NamedSharding(jax.sharding.Mesh(np.array([device]), ("one",)), P())
+  one = NamedSharding(jax.sharding.Mesh(np.array(devices[:1]), ("one",)), P())
   params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
   builder = ScanBuilder(config.num_point_tokens, config.token_order, cfg.data.grid_size,
                         caps=worst_case_caps(bucket))
-  args = (params, jax.ShapeDtypeStruct((1, views) + tuple(image_hw) + (3,), jnp.uint8),
+  image_hw = tuple(cfg.data.pipeline.image_hw)
+  args = (params, jax.ShapeDtypeStruct((1, views) + image_hw + (3,), jnp.uint8),
           jax.ShapeDtypeStruct((1, views, 3, 3), jnp.float32),
           jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), scan_shapes(builder)))
   args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), args)
+  report({"hbm_gib": hbm / GIB, "bucket": bucket, "image_hw": list(image_hw),
+          "params_gib_total": _device_bytes(args[0]) / GIB})
   compile_fn = lambda: forward_fn(drs_vpt.DRSVPT(config)).lower(*args).compile()
-  return analyse_or_refusal(compile_fn, hbm) | {
-      "program": "registrar", "views": views, "image_hw": list(image_hw), "bucket": bucket,
-      "levels": config.pyramid.levels, "iterations_per_level": config.align.num_iters}
+  report(analyse_or_refusal(compile_fn, hbm))
 
 
-def search(cfg, devices, hbm, views, policies: list[str], max_batch: int) -> list[dict]:
+def measure(kind: str, cfg, topology_name: str, timeout_s: float, assignment_only: bool = False,
+            **spec) -> dict:
+  """One program's row, compiled in a child process (utils/isolated.py). If the child is
+  stopped (assignment_only: as soon as the buffer assignment is written) or dies before the
+  executable exists, XLA's buffer assignment (written before code generation) still says how
+  much HBM the program is assigned and whether it fits."""
+  child, module = {"train": (_train_child, "jit_step"),
+                   "registrar": (_registrar_child, "lambda")}[kind]
+  with tempfile.TemporaryDirectory(prefix="drs_vpt_aot_") as dump:
+    start = time.perf_counter()
+    until = (lambda: isolated.assignment_written(dump, module)) if assignment_only else None
+    row, stopped = isolated.run_isolated(child, (cfg, topology_name, *spec.values()), dump,
+                                         timeout_s, stop_when=until)
+    if "error" in row:
+      raise RuntimeError(f"{kind} program on {topology_name}: {row['error']}")
+    assigned = isolated.buffer_assignment(dump, module) or {}
+    row |= assigned
+    if "fits" not in row:
+      hbm = assigned.get("assigned_hbm_gib")
+      row |= {"fits": None if hbm is None else bool(hbm <= row["hbm_gib"]),
+                         "compile_s": time.perf_counter() - start,
+                         "executable": f"not built: the compile {stopped}"}
+  return row | {"program": kind} | spec
+
+
+def search(cfg, topology_name: str, views: int, policies: list[str], max_batch: int,
+           timeout_s: float, assignment_only: bool) -> list[dict]:
   """For each remat policy: per-device batches 1, 2, 4, ... until one does not fit."""
   rows = []
   for remat in policies:
     b = 1
     while b <= max_batch:
-      row = train_program(cfg, devices, hbm, b, views, remat)
+      row = measure("train", cfg, topology_name, timeout_s, assignment_only,
+                    per_device_batch=b, views=views, remat=remat)
       rows.append(row)
       print(format_row(row), flush=True)
       if not row["fits"]:
@@ -207,24 +244,25 @@ def search(cfg, devices, hbm, views, policies: list[str], max_batch: int) -> lis
   return rows
 
 
-COLUMNS = (("argument_gib", "arg GiB"), ("output_gib", "out GiB"), ("temp_gib", "temp GiB"),
-           ("peak_gib", "peak GiB"), ("hbm_gib", "HBM GiB"), ("params_gib_per_device", "params"),
+COLUMNS = (("assigned_hbm_gib", "assigned"), ("peak_gib", "peak GiB"), ("temp_gib", "temp GiB"),
+           ("argument_gib", "arg GiB"), ("hbm_gib", "HBM GiB"), ("params_gib_per_device", "params"),
            ("opt_state_gib_per_device", "opt"), ("xla_tflop_per_device", "TFLOP/dev"),
            ("tpu_custom_calls", "kernels"), ("compile_s", "compile s"))
 
 
 def table_header() -> str:
-  return f"{'program':34s} {'fits':>5s} " + " ".join(f"{h:>9s}" for _, h in COLUMNS)
+  return f"{'program':36s} {'fits':>5s} " + " ".join(f"{h:>9s}" for _, h in COLUMNS)
 
 
 def format_row(r: dict) -> str:
-  """One table line; a value XLA did not report (a refused program) shows as '-'."""
-  what = (f"train b={r['per_device_batch']} remat={r['remat']}" if r["program"] == "train"
-          else f"registrar {r['views']}x{r['image_hw'][0]}x{r['image_hw'][1]} +{r['bucket']}")
+  """One table line; a value XLA did not report shows as '-'."""
+  what = (f"train b={r['per_device_batch']} remat={r['remat'] or 'config'}"
+          if r["program"] == "train" else f"registrar {r['views']} views +{r.get('bucket')} pts")
   cell = lambda v: f"{'-':>9s}" if v is None else (f"{v:9d}" if isinstance(v, int)
                                                    else f"{v:9.2f}")
-  return (f"{what:34s} {'yes' if r['fits'] else 'NO':>5s} "
-          + " ".join(cell(r.get(k)) for k, _ in COLUMNS))
+  fits = {True: "yes", False: "NO", None: "?"}[r["fits"]]
+  return (f"{what:36s} {fits:>5s} " + " ".join(cell(r.get(k)) for k, _ in COLUMNS)
+          + f"  {r['executable']}")
 
 
 def main(argv):
@@ -233,25 +271,28 @@ def main(argv):
   cfg = f.config
   devices, hbm = topology(f.topology)
   hosts = len({d.process_index for d in devices})
-  header = {"benchmark": "aot", "date": time.strftime("%Y-%m-%d"), "topology": f.topology,
+  result = {"benchmark": "aot", "date": time.strftime("%Y-%m-%d"), "topology": f.topology,
             "device_kind": devices[0].device_kind, "devices": len(devices), "hosts": hosts,
-            "config": cfg.variant, "jax": jax.__version__, "libtpu": _libtpu_version()}
+            "config": cfg.variant, "jax": jax.__version__, "libtpu": _libtpu_version(),
+            "counted_tflop_per_example": COUNTED_TFLOP_PER_EXAMPLE
+            if cfg.model.preset == "full" else None}
   print(f"{f.topology}: {len(devices)} x {devices[0].device_kind} on {hosts} host(s), "
         f"{hbm / GIB:.1f} GiB HBM per device; config {cfg.variant}", flush=True)
-  programs, views = f.programs.split(","), f.views
-  rows = []
+  programs, rows = f.programs.split(","), []
   print(table_header(), flush=True)
   if "train" in programs:
     if f.search:
-      rows += search(cfg, devices, hbm, views, f.remat.split(","), f.max_batch)
+      rows += search(cfg, f.topology, f.views, f.remat.split(","), f.max_batch, f.timeout,
+                     f.assignment_only)
     else:
-      rows.append(train_program(cfg, devices, hbm, f.batch, views))
+      rows.append(measure("train", cfg, f.topology, f.timeout, f.assignment_only,
+                          per_device_batch=f.batch, views=f.views, remat=None))
       print(format_row(rows[-1]), flush=True)
   if "registrar" in programs:
-    hw = tuple(cfg.data.pipeline.image_hw)
-    rows.append(registrar_program(cfg, devices[0], hbm, views, hw, cfg.data.pipeline.point_budget))
+    rows.append(measure("registrar", cfg, f.topology, f.timeout, f.assignment_only,
+                        views=f.views))
     print(format_row(rows[-1]), flush=True)
-  result = header | {"programs": rows}
+  result["programs"] = rows
   fitting = [r for r in rows if r["program"] == "train" and r["fits"]]
   if fitting:
     best = max(fitting, key=lambda r: r["per_device_batch"])
@@ -262,7 +303,7 @@ def main(argv):
     with open(f.json, "w") as fh:
       fh.write(text + "\n")
   train_rows = [r for r in rows if r["program"] == "train"]
-  if train_rows and not train_rows[0]["fits"]:
+  if train_rows and train_rows[0]["fits"] is False:
     print(f"the train step does not fit {devices[0].device_kind} at per-device batch "
           f"{train_rows[0]['per_device_batch']}", file=sys.stderr)
     sys.exit(1)
@@ -286,4 +327,7 @@ if __name__ == "__main__":
   flags.DEFINE_string("remat", "dots_no_batch,full", "Trunk remat policies for --search.")
   flags.DEFINE_integer("max_batch", 16, "Largest per-device batch --search tries.")
   flags.DEFINE_string("json", None, "Also write the JSON here.")
+  flags.DEFINE_float("timeout", 3600, "Seconds one program's compile may take.")
+  flags.DEFINE_bool("assignment_only", False, "Stop each compile once XLA has assigned HBM "
+                    "(fits or not, in minutes; no executable, FLOPs or kernel count).")
   app.run(main)

@@ -50,7 +50,19 @@ def tiny_checkpoint(tmp_path_factory) -> str:
   return _tiny_checkpoint(str(tmp_path_factory.mktemp("tiny_checkpoint")))
 
 
+# Minutes each: the training subprocesses and the TPU ahead-of-time compile. `make test-fast`
+# leaves them out (-m "not slow").
+SLOW = ("tests/test_train.py", "tests/test_aot.py")
+
+
+def pytest_configure(config):
+  config.addinivalue_line("markers", "slow: a training subprocess or a TPU compile (minutes)")
+
+
 def pytest_collection_modifyitems(items):
-  """The training subprocess tests (minutes each) first, so that with `--dist worksteal` one
-  worker starts them while the other takes everything else."""
-  items.sort(key=lambda item: not item.nodeid.startswith("tests/test_train.py"))
+  """The slow tests first, so that with `--dist worksteal` one worker starts them while the
+  other takes everything else."""
+  for item in items:
+    if item.nodeid.startswith(SLOW):
+      item.add_marker(pytest.mark.slow)
+  items.sort(key=lambda item: not item.nodeid.startswith(SLOW))
