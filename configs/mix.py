@@ -10,7 +10,10 @@ pretrained weights here, trains the image encoder too (Sonata stays fixed, see b
 reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py).
 `full` is the paper's recipe: ViT-L + Sonata + the 24-block trunk initialised from MapAnything
 V1 and Sonata, 4 views at 518 long side, 50k points, the wide-baseline perturbation, bf16
-compute, FSDP over the trunk.
+compute, FSDP over the trunk, the encoder and Sonata (params and Adam moments). `full_<chip>`
+(e.g. `full_v5e`) is `full` with the per-host batch and FSDP size measured to fit that TPU chip
+(TPU_RECIPES below; launch/README.md). Attention and other kernels follow the platform the
+program is compiled for (models/attention.py), so no config names one.
 """
 
 import ml_collections
@@ -96,9 +99,30 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   c.train.update(steps=1200, log_every=25, checkpoint_every=400, keep=2)
 
 
+# `full` per TPU chip, from ahead-of-time compiles of its train step (python -m drs_vpt_jax.aot;
+# benchmarks/RESULTS.md, "Ahead-of-time TPU compiles"): chips per host, the per-device batch
+# that fits, the trunk's remat policy and the FSDP axis size (a divisor of the slice's chips).
+TPU_RECIPES = {
+    # HBM assigned of 16 GiB: batch 1 10.7 (dots_no_batch), batch 2 15.6 (dots_no_batch, too
+    # tight) or 13.8 (full).
+    "v5e": dict(chips_per_host=4, per_device_batch=2, remat="full", fsdp=8),
+}
+
+
+def _on_tpu(chip: str):
+  def apply(c: ml_collections.ConfigDict) -> None:
+    _full(c)
+    recipe = TPU_RECIPES[chip]
+    c.data.pipeline.batch_size = recipe["chips_per_host"] * recipe["per_device_batch"]
+    c.mesh.fsdp = recipe["fsdp"]
+    c.model.overrides.trunk.remat = recipe["remat"]
+  return apply
+
+
 def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c = _base()
-  variants = {"full": _full, "synthetic": _synthetic}
+  variants = {"full": _full, "synthetic": _synthetic} | {
+      f"full_{chip}": _on_tpu(chip) for chip in TPU_RECIPES}
   if arg not in variants:
     raise ValueError(f"unknown variant {arg!r}; expected one of {sorted(variants)}")
   variants[arg](c)

@@ -170,7 +170,8 @@ def _train_child(report, cfg, topology_name: str, per_device_batch: int, views: 
                  remat: str | None) -> None:
   devices, hbm = topology(topology_name)
   model_config, mesh, state, step = _training(cfg, devices, remat)
-  report(_state_sizes(state, mesh) | {"hbm_gib": hbm / GIB})
+  report(_state_sizes(state, mesh) | {"hbm_gib": hbm / GIB,
+                                      "trunk_remat": model_config.trunk.remat})
   batch = _abstract_batch(cfg, model_config, mesh, per_device_batch, views)
 
   def compile_fn():
@@ -256,7 +257,7 @@ def table_header() -> str:
 
 def format_row(r: dict) -> str:
   """One table line; a value XLA did not report shows as '-'."""
-  what = (f"train b={r['per_device_batch']} remat={r['remat'] or 'config'}"
+  what = (f"train b={r['per_device_batch']} remat={r.get('trunk_remat', r['remat'])}"
           if r["program"] == "train" else f"registrar {r['views']} views +{r.get('bucket')} pts")
   cell = lambda v: f"{'-':>9s}" if v is None else (f"{v:9d}" if isinstance(v, int)
                                                    else f"{v:9.2f}")
@@ -296,7 +297,8 @@ def main(argv):
   fitting = [r for r in rows if r["program"] == "train" and r["fits"]]
   if fitting:
     best = max(fitting, key=lambda r: r["per_device_batch"])
-    result["largest_fitting_train"] = {k: best[k] for k in ("per_device_batch", "remat")}
+    result["largest_fitting_train"] = {k: best.get(k) for k in ("per_device_batch",
+                                                                 "trunk_remat")}
   text = json.dumps(result, indent=1)
   print(text)
   if f.json:

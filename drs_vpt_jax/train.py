@@ -259,6 +259,11 @@ def train(cfg, workdir: str) -> dict[str, float]:
 
 
 def _train(cfg, workdir: str, mesh) -> dict[str, float]:
+  local = cfg.data.pipeline.batch_size
+  if local % jax.local_device_count():
+    raise ValueError(f"data.pipeline.batch_size={local} (per host) must be a multiple of this "
+                     f"host's {jax.local_device_count()} devices: the batch is sharded over all "
+                     f"of them (e.g. --config=configs/mix.py:full_v5e on TPU v5e)")
   os.makedirs(workdir, exist_ok=True)
   model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   model = drs_vpt.DRSVPT(model_config)

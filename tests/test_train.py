@@ -110,8 +110,10 @@ SHARDED = textwrap.dedent("""
   from jax.sharding import NamedSharding, PartitionSpec as P
   sys.path.insert(0, "tests")
   from small_train import small_setup
-  from drs_vpt_jax import parallel
-  _, _, batch, state, step = small_setup(batch_size=8)
+  from drs_vpt_jax import parallel, train
+  from drs_vpt_jax.optim import OptimConfig, make_optimizer
+  from drs_vpt_jax.utils.config import replace_nested
+  cfg, _, batch, state, step = small_setup(batch_size=8)
   one_step = jax.jit(step)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
   s1, m1 = one_step(*one)
@@ -122,16 +124,17 @@ SHARDED = textwrap.dedent("""
                   zip(jax.tree.leaves(s_nan["params"]), jax.tree.leaves(state["params"])))
   mesh = parallel.make_mesh(data=4, fsdp=2)
   rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
-  shard = {"step": NamedSharding(mesh, P()), "rng": NamedSharding(mesh, P()),
-           "params": parallel.param_sharding(state["params"], mesh, rules),
-           "opt_state": jax.tree.map(lambda _: NamedSharding(mesh, P()), state["opt_state"])}
+  tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), state["params"])
+  shard = train.state_shardings(state, tx, mesh, rules)  # Adam's moments sharded as their params
   sharded_params = sum(s.spec != P() for s in jax.tree.leaves(shard["params"]))
+  sharded_moments = sum(s.spec != P() for s in jax.tree.leaves(shard["opt_state"]))
   s8, m8 = jax.jit(step, out_shardings=(shard, None))(jax.device_put(state, shard),
                                                        parallel.global_batch(batch, mesh))
   diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(a)).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s8["params"])))
   print(json.dumps({"loss_1": float(m1["loss"]), "loss_8": float(m8["loss"]), "param_rel": diff,
                     "sharded_params": int(sharded_params), "ok": bool(m1["update_ok"]),
+                    "sharded_moments": int(sharded_moments),
                     "nan_ok": bool(m_nan["update_ok"]), "nan_grad": float(m_nan["grad_norm"]),
                     "nan_unchanged": unchanged, "nan_step": int(s_nan["step"])}))
 """)
@@ -143,7 +146,7 @@ def test_sharded_step_equals_one_device_and_nan_guard():
                        capture_output=True, text=True, timeout=900)
   assert run.returncode == 0, run.stderr[-3000:]
   r = json.loads(run.stdout.strip().splitlines()[-1])
-  assert r["sharded_params"] > 0
+  assert r["sharded_params"] > 0 and r["sharded_moments"] == 2 * r["sharded_params"]
   # Sums over the batch and the FSDP gathers reorder float32 additions: 1e-5 relative.
   assert abs(r["loss_1"] - r["loss_8"]) <= 1e-5 * abs(r["loss_1"])
   assert r["param_rel"] < 1e-5

@@ -99,19 +99,12 @@ def splash_attention(q: Array, k: Array, v: Array, key_mask: Array | None = None
   return jnp.moveaxis(out, 1, 2)[:, :t].astype(q.dtype)
 
 
-def mesh_batch_axes() -> tuple[str, ...]:
-  """The batch axes of the mesh being traced under (`jax.set_mesh`); () without a mesh."""
+def mesh_batch_axes(batch: int) -> tuple[str, ...]:
+  """The batch axes of the mesh being traced under (`jax.set_mesh`) when `batch` divides over
+  them; () without a mesh or when it does not divide."""
   mesh = jax.sharding.get_abstract_mesh()
-  return () if mesh.empty else tuple(a for a in BATCH_AXES if a in mesh.axis_names)
-
-
-def _batch_spec(batch: int, batch_sharded: bool) -> P | None:
-  """The shard_map spec of the leading axis under the current mesh; None: the batch does not
-  divide over the mesh's batch axes (the kernel cannot be used)."""
-  mesh, axes = jax.sharding.get_abstract_mesh(), mesh_batch_axes()
-  if not batch_sharded or not axes:
-    return P()
-  return P(axes) if batch % math.prod(mesh.shape[a] for a in axes) == 0 else None
+  axes = () if mesh.empty else tuple(a for a in BATCH_AXES if a in mesh.axis_names)
+  return axes if axes and batch % math.prod(mesh.shape[a] for a in axes) == 0 else ()
 
 
 def _on_mesh(kernel, q: Array, k: Array, v: Array, key_mask: Array | None,
@@ -123,8 +116,11 @@ def _on_mesh(kernel, q: Array, k: Array, v: Array, key_mask: Array | None,
     return kernel(q, k, v, key_mask)
   if key_mask is None:
     key_mask = jnp.ones(k.shape[:2], bool)
-  spec = _batch_spec(q.shape[0], batch_sharded)
-  if spec is None:
+  if not batch_sharded:  # per example, inside a vmap over the sharded batch: replicated here
+    spec = P()
+  elif axes := mesh_batch_axes(q.shape[0]):
+    spec = P(axes)
+  else:  # the batch does not divide over the mesh: XLA partitions its own attention
     return _xla(q, k, v, key_mask)
   sharded = jax.shard_map(kernel, mesh=mesh, in_specs=(spec, spec, spec, spec),
                           out_specs=spec, check_vma=False)

@@ -211,7 +211,8 @@ class DRSVPT(nn.Module):
     # One cloud per Sonata call; under a mesh the vmapped batch axis keeps its sharding, so
     # the per-cloud kernels (attention's shard_map) see one example per device.
     run = nn.vmap(lambda m, f, s: m(f, s, deterministic)[0], variable_axes={"params": None},
-                  split_rngs={"params": False, "dropout": True}, spmd_axis_name=mesh_batch_axes() or None)
+                  split_rngs={"params": False, "dropout": True},
+                  spmd_axis_name=mesh_batch_axes(scan["feat"].shape[0]) or None)
     features = run(Sonata(self.config.sonata, name="sonata"), scan["feat"], scan)
     return jax.lax.stop_gradient(features) if self.config.sonata_frozen else features
 
