@@ -91,7 +91,6 @@ def analyse(compiled, hbm: float, seconds: float) -> dict:
   peak = (mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes
           + mem.temp_size_in_bytes + mem.generated_code_size_in_bytes)
   hlo = compiled.as_text()
-  kernels = sorted(set(re.findall(r"splash_mha_\w+|flash_attention\w*", hlo)))
   return {"argument_gib": mem.argument_size_in_bytes / GIB,
           "output_gib": mem.output_size_in_bytes / GIB, "alias_gib": mem.alias_size_in_bytes / GIB,
           "temp_gib": mem.temp_size_in_bytes / GIB,
@@ -99,7 +98,12 @@ def analyse(compiled, hbm: float, seconds: float) -> dict:
           "hbm_gib": hbm / GIB, "fits": bool(peak <= hbm),
           "xla_tflop_per_device": float(cost.get("flops", 0.0)) / 1e12,
           "tpu_custom_calls": hlo.count('custom_call_target="tpu_custom_call"'),
-          "pallas_kernels": kernels, "compile_s": seconds}
+          "compile_s": seconds} | kernels_in(hlo)
+
+
+def kernels_in(hlo: str) -> dict:
+  """The Pallas (Mosaic) kernels named in HLO or StableHLO text."""
+  return {"pallas_kernels": sorted(set(re.findall(r"splash_mha_\w+|flash_attention\w*", hlo)))}
 
 
 def model_config_for(cfg, remat: str | None) -> drs_vpt.DRSVPTConfig:
@@ -177,7 +181,8 @@ def _train_child(report, cfg, topology_name: str, per_device_batch: int, views: 
   def compile_fn():
     with jax.set_mesh(mesh):
       lowered = step.lower(state, batch)
-    report({"lowered": True})
+    text = lowered.as_text()
+    report({"lowered_tpu_custom_calls": text.count("tpu_custom_call")} | kernels_in(text))
     return lowered.compile()
 
   report(analyse_or_refusal(compile_fn, hbm))
@@ -199,7 +204,12 @@ def _registrar_child(report, cfg, topology_name: str, views: int) -> None:
   args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), args)
   report({"hbm_gib": hbm / GIB, "bucket": bucket, "image_hw": list(image_hw),
           "params_gib_total": _device_bytes(args[0]) / GIB})
-  compile_fn = lambda: forward_fn(drs_vpt.DRSVPT(config)).lower(*args).compile()
+  def compile_fn():
+    lowered = forward_fn(drs_vpt.DRSVPT(config)).lower(*args)
+    text = lowered.as_text()
+    report({"lowered_tpu_custom_calls": text.count("tpu_custom_call")} | kernels_in(text))
+    return lowered.compile()
+
   report(analyse_or_refusal(compile_fn, hbm))
 
 
