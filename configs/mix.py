@@ -100,12 +100,18 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
 
 
 # `full` per TPU chip, from ahead-of-time compiles of its train step (python -m drs_vpt_jax.aot;
-# benchmarks/RESULTS.md, "Ahead-of-time TPU compiles"): chips per host, the per-device batch
-# that fits, the trunk's remat policy and the FSDP axis size (a divisor of the slice's chips).
+# benchmarks/RESULTS.md, "Ahead-of-time TPU compiles"): devices per host (as the topology lists
+# them), the per-device batch that fits, the trunk's remat policy and the FSDP axis size (a
+# divisor of the slice's devices). In comments: XLA's assigned HBM per device.
 TPU_RECIPES = {
-    # HBM assigned of 16 GiB: batch 1 10.7 (dots_no_batch), batch 2 15.6 (dots_no_batch, too
-    # tight) or 13.8 (full).
-    "v5e": dict(chips_per_host=4, per_device_batch=2, remat="full", fsdp=8),
+    # 16 GiB: batch 1 10.7 (dots_no_batch), batch 2 15.6 (dots_no_batch, too tight), 13.8 (full).
+    "v5e": dict(devices_per_host=4, per_device_batch=2, remat="full", fsdp=8),
+    # 95 GiB (v5p:2x2x1, 4 devices of one megacore chip each): batch 1 11.2, batch 4 38.0.
+    "v5p": dict(devices_per_host=4, per_device_batch=4, remat="dots_no_batch", fsdp=4),
+    # 32 GiB: batch 1 16.3.
+    "v6e": dict(devices_per_host=4, per_device_batch=1, remat="dots_no_batch", fsdp=8),
+    # 16 GiB per TensorCore (v4:2x2x1 lists 8): batch 1 11.6.
+    "v4": dict(devices_per_host=8, per_device_batch=1, remat="dots_no_batch", fsdp=8),
 }
 
 
@@ -113,7 +119,7 @@ def _on_tpu(chip: str):
   def apply(c: ml_collections.ConfigDict) -> None:
     _full(c)
     recipe = TPU_RECIPES[chip]
-    c.data.pipeline.batch_size = recipe["chips_per_host"] * recipe["per_device_batch"]
+    c.data.pipeline.batch_size = recipe["devices_per_host"] * recipe["per_device_batch"]
     c.mesh.fsdp = recipe["fsdp"]
     c.model.overrides.trunk.remat = recipe["remat"]
   return apply
