@@ -116,10 +116,12 @@ SHARDED = textwrap.dedent("""
   cfg, _, batch, state, step = small_setup(batch_size=8)
   one_step = jax.jit(step)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
-  s1, m1 = one_step(*one)
+  with jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1])):  # traced as train.py does
+    s1, m1 = one_step(*one)
   # The NaN guard, on the same compiled step: a poisoned batch must leave the state alone.
   poisoned = dict(one[1], intrinsics=one[1]["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
-  s_nan, m_nan = one_step(one[0], poisoned)
+  with jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1])):
+    s_nan, m_nan = one_step(one[0], poisoned)
   unchanged = all(bool(jnp.array_equal(a, b)) for a, b in
                   zip(jax.tree.leaves(s_nan["params"]), jax.tree.leaves(state["params"])))
   mesh = parallel.make_mesh(data=4, fsdp=2)
@@ -128,8 +130,9 @@ SHARDED = textwrap.dedent("""
   shard = train.state_shardings(state, tx, mesh, rules)  # Adam's moments sharded as their params
   sharded_params = sum(s.spec != P() for s in jax.tree.leaves(shard["params"]))
   sharded_moments = sum(s.spec != P() for s in jax.tree.leaves(shard["opt_state"]))
-  s8, m8 = jax.jit(step, out_shardings=(shard, None))(jax.device_put(state, shard),
-                                                       parallel.global_batch(batch, mesh))
+  with jax.set_mesh(mesh):
+    s8, m8 = jax.jit(step, out_shardings=(shard, None))(jax.device_put(state, shard),
+                                                         parallel.global_batch(batch, mesh))
   diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(a)).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s8["params"])))
   print(json.dumps({"loss_1": float(m1["loss"]), "loss_8": float(m8["loss"]), "param_rel": diff,
@@ -174,8 +177,9 @@ MULTIPROCESS = textwrap.dedent("""
   mesh = parallel.make_mesh(data=2)
   parallel.barrier("batch_ready")
   replicated = NamedSharding(mesh, P())
-  new, metrics = jax.jit(step, out_shardings=(replicated, replicated))(
-      jax.device_put(state, replicated), parallel.global_batch(batch, mesh))
+  with jax.set_mesh(mesh):  # traced as train.py does
+    new, metrics = jax.jit(step, out_shardings=(replicated, replicated))(
+        jax.device_put(state, replicated), parallel.global_batch(batch, mesh))
   leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(new["params"])]
   print(json.dumps({"processes": jax.process_count(), "devices": jax.device_count(),
                     "loss": float(metrics["loss"].addressable_data(0)),
