@@ -70,8 +70,7 @@ def main():
     model = drs_vpt.DRSVPT(config)
     forward = jax.jit(lambda p: model.apply(p, images, K, scan).T_cam0_scan)
     tx, schedules = make_optimizer(OptimConfig(frozen=(r"^encoder/",)), params["params"])
-    state = {"step": jnp.zeros((), jnp.int32), "params": params["params"],
-             "opt_state": tx.init(params["params"]), "rng": jax.random.key_data(jax.random.key(1))}
+    state = train.make_state(params["params"], tx, jax.random.key(1))
     step = jax.jit(train.make_train_step(model, tx, schedules["default"], losses.LossConfig()))
     out = {}
     start = time.perf_counter()

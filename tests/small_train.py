@@ -4,7 +4,6 @@ import os
 import sys
 
 import jax
-import jax.numpy as jnp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -38,8 +37,7 @@ def small_setup(batch_size: int = 2):
   cfg, model_config = small_config(batch_size)
   params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
   tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.key(1))}
+  state = train.make_state(params, tx, jax.random.key(1))
   step = train.make_train_step(drs_vpt.DRSVPT(model_config), tx, schedules["default"],
                                losses.LossConfig())
   return cfg, model_config, small_batch(cfg, model_config), state, step
