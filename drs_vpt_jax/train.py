@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax import losses, parallel
+from drs_vpt_jax import losses, parallel, plots, viz
 from drs_vpt_jax.checkpoint import Checkpointer
 from drs_vpt_jax.data import pipeline
 from drs_vpt_jax.data.sources import make_source
@@ -140,8 +140,9 @@ def make_train_step(model, tx, schedule, loss_config, gt_starts=None):
 
 
 def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
-  """Per element [B], for the raw head and each level: rotation (degrees, geodesic),
-  translation (m) and the reprojection error (px, the median over the scan's voxels seen in
+  """Per element [B], for the raw head, each level and the prior (the unperturbed extrinsic,
+  if the batch has it: what a model that learnt nothing would answer): rotation (degrees,
+  geodesic), translation (m) and the reprojection error (px, the median over the voxels seen in
   view 0 under the ground truth: what the refinement is trained to reduce; a voxel that leaves
   the image or goes behind the camera counts as the image diagonal)."""
   T_gt, K, image_hw = batch["T_cam0_scan"], batch["intrinsics"][:, 0], batch["images"].shape[2:4]
@@ -149,6 +150,8 @@ def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
   uv_gt, seen = geo.project(geo.transform(T_gt, points), K, image_hw)
   seen = seen & valid
   poses = {"head": out.T_init} | {f"level_{i}": T for i, T in enumerate(out.alignment.T_levels)}
+  if "T_cam0_scan_prior" in batch:  # the no-learning answer: the unperturbed extrinsic
+    poses = {"prior": batch["T_cam0_scan_prior"]} | poses
   errors = {}
   for name, T in poses.items():
     rot, trans = geo.pose_error(T, T_gt)
@@ -159,6 +162,41 @@ def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
     errors[f"{name}/rot_deg"], errors[f"{name}/trans_m"] = jnp.rad2deg(rot), trans
     errors[f"{name}/reproj_px"] = jnp.nanmedian(px, axis=-1)
   return errors
+
+
+def registration_poses(out, batch: dict) -> dict[str, jax.Array]:
+  """T_cam0_scan [B, 4, 4] by name: the truth, the prior (if the batch has it), the raw head
+  and each level."""
+  poses = {"truth": batch["T_cam0_scan"]}
+  if "T_cam0_scan_prior" in batch:
+    poses["prior"] = batch["T_cam0_scan_prior"]
+  return poses | {"head": out.T_init} | {
+      f"level {i}": T for i, T in enumerate(out.alignment.T_levels)}
+
+
+def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: int = 4
+                   ) -> list[str]:
+  """curves.png (the run's metrics.jsonl) and, given held-out batches, registrations.png: the
+  scan on view 0 of the first `scenes` of them at each pose of `poses_fn` (registration_poses),
+  titled with its error. Returns the paths written."""
+  paths = [plots.training_curves(os.path.join(workdir, "metrics.jsonl"),
+                                 os.path.join(workdir, "curves.png"))]
+  rows = []
+  for batch in batches:
+    poses = jax.tree.map(np.asarray, poses_fn(params, jax.tree.map(jnp.asarray, batch)))
+    for b in range(len(poses["truth"])):
+      if len(rows) < scenes:
+        rot, trans = (np.asarray(e) for e in geo.pose_error(
+            jnp.stack([T[b] for T in poses.values()]), jnp.asarray(poses["truth"][b])))
+        titles = {f"{name} {np.rad2deg(r):.1f} deg {t:.2f} m": T[b]
+                  for (name, T), r, t in zip(poses.items(), rot, trans)}
+        scan = batch["scan"]
+        rows.append(viz.registration_row(batch["images"][b, 0],
+                                         scan["coord_0"][b][scan["valid_0"][b]],
+                                         batch["intrinsics"][b, 0], titles))
+  if rows:
+    paths.append(viz.save_png(os.path.join(workdir, "registrations.png"), viz.stack(rows)))
+  return paths
 
 
 def evaluate(eval_fn, params, evals) -> dict[str, float]:
@@ -287,13 +325,16 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
     print(f"resumed from step {start}", flush=True)
   parallel.barrier("train_start")  # every process restored and built its data
   state = jax.device_put(state, shardings)
-  eval_fn = jax.jit(lambda p, b: registration_errors(
-      model.apply({"params": p}, normalize(b["images"]), b["intrinsics"], b["scan"]), b))
+  apply = lambda p, b: model.apply({"params": p}, normalize(b["images"]), b["intrinsics"],
+                                   b["scan"])
+  eval_fn = jax.jit(lambda p, b: registration_errors(apply(p, b), b))
   writer = MetricWriter(workdir)
   untrained_path = os.path.join(workdir, "eval_untrained.json")
   if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
+    untrained = evaluate(eval_fn, state["params"], evals)
+    writer.write(0, untrained)
     with open(untrained_path, "w") as f:  # the baseline a trained model must beat
-      json.dump(evaluate(eval_fn, state["params"], evals), f, indent=1)
+      json.dump(untrained, f, indent=1)
   config_json = json.loads(cfg.to_json())
   flops, bad_in_a_row, last_eval = None, 0, {}
   timer, done_at_timer = time.perf_counter(), int(state["step"])
@@ -331,6 +372,10 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
     last_eval = evaluate(eval_fn, state["params"], evals)
   ckpt.close()
   writer.close()
+  if jax.process_index() == 0:
+    poses_fn = jax.jit(lambda p, b: registration_poses(apply(p, b), b))
+    for path in write_pictures(workdir, poses_fn, state["params"], evals[0][1] if evals else []):
+      print(f"wrote {path}", flush=True)
   untrained = json.load(open(untrained_path)) if os.path.isfile(untrained_path) else {}
   return {k.replace("eval/", "eval/untrained:", 1): v for k, v in untrained.items()} | last_eval
 

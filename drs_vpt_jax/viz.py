@@ -126,3 +126,48 @@ def mark(image: np.ndarray, uv: tuple[float, float], radius: int = 5,
   ImageDraw.Draw(img).ellipse([u - radius, v - radius, u + radius, v + radius], outline=colour,
                               width=2)
   return np.asarray(img)
+
+
+def project_scan(points: np.ndarray, T_cam_scan: np.ndarray, K: np.ndarray,
+                 image_hw: tuple[int, int], min_depth: float = 0.1
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(uv [N, 2], depth [N], inside [N]) of scan points [N, 3] under T_cam_scan and K."""
+  T = np.asarray(T_cam_scan, np.float64)
+  cam = np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+  z = cam[:, 2]
+  uv = cam[:, :2] / np.maximum(z, 1e-9)[:, None] * np.diag(K)[:2] + np.asarray(K)[:2, 2]
+  h, w = image_hw
+  inside = (z > min_depth) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+  return uv, z, inside
+
+
+def registration_row(image: np.ndarray, points: np.ndarray, K: np.ndarray,
+                     poses: dict[str, np.ndarray], scale: int = 2) -> np.ndarray:
+  """The scan on the image at each named pose (e.g. truth, head, each level), coloured by
+  depth on one range (the truth's), upscaled by `scale`, side by side with the names."""
+  big = np.asarray(Image.fromarray(np.asarray(image, np.uint8)).resize(
+      (image.shape[1] * scale, image.shape[0] * scale), Image.BILINEAR))
+  K_big = np.asarray(K, np.float64).copy()
+  K_big[:2] *= scale
+  K_big[:2, 2] += (scale - 1) / 2  # pixel centres: (c + 0.5) s - 0.5
+  first = next(iter(poses.values()))
+  _, z, inside = project_scan(points, first, K_big, big.shape[:2])
+  value_range = (float(np.percentile(z[inside], 2)), float(np.percentile(z[inside], 98))) \
+      if inside.any() else (0.0, 1.0)
+  tiles = []
+  for T in poses.values():
+    uv, z, inside = project_scan(points, T, K_big, big.shape[:2])
+    tiles.append(overlay_points(big, uv, z, inside, value_range=value_range, depth=z))
+  return panel(tiles, list(poses))
+
+
+def stack(images: list[np.ndarray], gap: int = 6) -> np.ndarray:
+  """Images one above the other on a white background, left-aligned."""
+  w = max(im.shape[1] for im in images)
+  canvas = Image.new("RGB", (w, sum(im.shape[0] for im in images) + gap * (len(images) - 1)),
+                     (255, 255, 255))
+  y = 0
+  for im in images:
+    canvas.paste(Image.fromarray(np.asarray(im, np.uint8)), (0, y))
+    y += im.shape[0] + gap
+  return np.asarray(canvas)

@@ -57,6 +57,22 @@ def test_batches_have_the_model_layout():
   assert np.all(np.abs(batch["T_cam0_scan"][:, :3, 3]) < 200)
 
 
+def test_the_prior_is_the_extrinsic_without_the_perturbation():
+  import dataclasses
+  for frame in ("camera", "sensor"):
+    batch = next(iter(_pipe(dataclasses.replace(CONFIG, scan_frame=frame, max_translation=1.0,
+                                                max_yaw_deg=20.0))))
+    for e in range(2):  # same sample, unperturbed: the rig's own extrinsic (or identity)
+      raw = Flaky(6).inner[int(batch["index"][e])] if batch["dataset_id"][e] == 0 else \
+          Flaky(4).inner[int(batch["index"][e])]
+      expected = np.eye(4) if frame == "camera" else raw.T_cam0_scan
+      np.testing.assert_allclose(batch["T_cam0_scan_prior"][e], expected, atol=1e-5)
+      # The truth is the prior moved by at most 20 degrees and sqrt(2) m in the camera.
+      delta = batch["T_cam0_scan"][e] @ np.linalg.inv(batch["T_cam0_scan_prior"][e])
+      angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+      assert angle <= 20.01 and np.linalg.norm(delta[:3, 3]) <= np.sqrt(2) + 1e-4
+
+
 def test_same_seed_same_order_and_resume_is_exact():
   a = _batches(iter(_pipe()), 3)
   b = _batches(iter(_pipe()), 3)

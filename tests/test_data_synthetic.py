@@ -84,3 +84,17 @@ def test_scan_normals_are_unit_and_face_the_sensor(sample):
   n_cam = n @ T[:3, :3].T
   facing = np.sum(n_cam * -cam, 1) / np.linalg.norm(cam, axis=1)
   assert np.mean(facing > 0) > 0.5
+
+
+def test_scans_come_in_their_sensors_frame(scene):
+  seed, config, sample = scene
+  scan = config.scan if config.scan != "auto" else ("lidar" if seed % 2 else "map")
+  rig = synthetic._rig(config.rig, scan, seed)
+  R, t = (np.asarray(x) for x in synthetic.RIGS[rig])
+  T = sample.T_cam0_scan
+  angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3] @ R.T) - 1) / 2, -1, 1)))
+  assert angle < 2.01 and np.all(np.abs(T[:3, 3] - t) < 0.0301)
+  if rig in ("kitti", "nuscenes"):  # z up: the ground lies below the sensor
+    assert np.percentile(sample.points[:, 2], 5) < -1.0
+  with pytest.raises(ValueError, match="rig"):
+    synthetic.SyntheticConfig(rig="velodyne")

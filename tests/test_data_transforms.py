@@ -72,6 +72,25 @@ def test_perturbed_scan_keeps_the_camera_frame_cloud():
   assert np.abs(out.points - cam(s)).max() > 0.1  # the scan did move
 
 
+def test_sensor_frame_perturbation_is_the_extrinsic_moved_in_the_camera():
+  s = _sample()
+  T = np.eye(4)  # a LiDAR mount: x forward, y left, z up, behind and above the camera
+  T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+  T[:3, 3] = [0.0, -0.1, -0.3]
+  s = s.replace(T_cam0_scan=T.astype(np.float32))
+  P = transforms.wide_baseline_perturbation(np.random.default_rng(3), 2.0, max_yaw=0.5)
+  cam = lambda x: x.points @ x.T_cam0_scan[:3, :3].T + x.T_cam0_scan[:3, 3]
+  for frame, truth in (("camera", np.linalg.inv(P)), ("sensor", np.linalg.inv(P) @ T)):
+    out = transforms.move_scan(s, transforms.perturbation_motion(P, T, frame))
+    np.testing.assert_allclose(out.T_cam0_scan, truth, atol=1e-5, err_msg=frame)
+    np.testing.assert_allclose(cam(out), cam(s), atol=1e-4, err_msg=frame)
+  # Without a perturbation the sensor frame is the scan's own frame.
+  np.testing.assert_allclose(transforms.perturbation_motion(np.eye(4), T, "sensor"), np.eye(4),
+                             atol=1e-12)
+  with pytest.raises(ValueError, match="scan_frame"):
+    transforms.perturbation_motion(P, T, "world")
+
+
 def test_voxel_downsample_keeps_one_point_per_voxel():
   points = np.random.default_rng(1).uniform(0, 1, (3000, 3))
   keep = transforms.voxel_downsample(points, 0.2, seed=5)

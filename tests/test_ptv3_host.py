@@ -194,7 +194,8 @@ def test_sonata_features_and_normals():
   feat, log_scale = features.sonata_features(plane, normals)
   assert feat.shape == (2000, 9) and np.all(feat[:, 3:6] == 0)
   assert log_scale == pytest.approx(np.log(features.scene_scale(plane)))
-  np.testing.assert_allclose(feat[:, 2], 0.0, atol=1e-7)  # z minimum shifted to 0
+  # Not centred: the scan frame's origin stays visible to the network.
+  np.testing.assert_allclose(feat[:, :3] * np.exp(log_scale), plane, rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="scene scale is zero"):
     features.scene_scale(np.ones((4, 3)))
 

@@ -53,6 +53,10 @@ class PipelineConfig:
   perturbation: str = "wide_baseline"  # "none" | "wide_baseline" | "so3"
   max_translation: float = 10.0  # metres, for the perturbation
   max_yaw_deg: float = 180.0  # the protocol's full turn; smaller for easy curricula
+  # The frame the perturbed scan is given in: "camera" (the protocol: camera 0's, so every
+  # ground truth is the perturbation's inverse) or "sensor" (the scan's own, as a rig hands it
+  # over: the ground truth is the rig's extrinsic perturbed; transforms.perturbation_motion).
+  scan_frame: str = "camera"
   random_crop: bool = True  # training: random crop offsets; False: centred (evaluation)
   seed: int = 0
   epochs: int | None = None  # None: repeat forever
@@ -63,6 +67,8 @@ class PipelineConfig:
   def __post_init__(self):
     if self.perturbation not in ("none", "wide_baseline", "so3"):
       raise ValueError(f"perturbation must be none, wide_baseline or so3, got {self.perturbation!r}")
+    if self.scan_frame not in transforms.SCAN_FRAMES:
+      raise ValueError(f"scan_frame must be one of {transforms.SCAN_FRAMES}, got {self.scan_frame!r}")
 
 
 class SafeSource:
@@ -90,7 +96,8 @@ class SafeSource:
 
 class ToExample(grain.transforms.RandomMap):
   """Sample -> one example: perturbed scan, images at the pipeline size, a point budget, the
-  built (unpadded) scan structure."""
+  built (unpadded) scan structure. T_cam0_scan_prior is the no-learning answer: the pose the
+  scan would have without the perturbation (the rig's extrinsic, or identity in camera frame)."""
 
   def __init__(self, config: PipelineConfig, builder: Builder):
     self.config, self.builder = config, builder
@@ -98,11 +105,13 @@ class ToExample(grain.transforms.RandomMap):
   def random_map(self, item: tuple[Sample, int, int, int], rng: np.random.Generator) -> dict:
     sample, skipped, index, dataset_id = item
     c = self.config
-    origin = np.zeros(3)
+    origin, T_prior = np.zeros(3), sample.T_cam0_scan
     if c.perturbation != "none":
       P = transforms.wide_baseline_perturbation(rng, c.max_translation, c.perturbation == "so3",
                                                 np.deg2rad(c.max_yaw_deg))
-      A = P @ sample.T_cam0_scan.astype(np.float64)
+      A = transforms.perturbation_motion(P, sample.T_cam0_scan, c.scan_frame)
+      A_unperturbed = transforms.perturbation_motion(np.eye(4), sample.T_cam0_scan, c.scan_frame)
+      T_prior = (sample.T_cam0_scan @ np.linalg.inv(A_unperturbed)).astype(np.float32)
       sample, origin = transforms.move_scan(sample, A), A[:3, 3]
     sample = transforms.resize_and_crop(sample, c.image_hw, rng if c.random_crop else None)
     if c.voxel:
@@ -119,7 +128,8 @@ class ToExample(grain.transforms.RandomMap):
     return {"images": sample.images, "intrinsics": sample.intrinsics,
             "T_cam0_cami": sample.T_cam0_cami, "depth": depth,
             "has_depth": np.asarray(sample.depth is not None),
-            "T_cam0_scan": sample.T_cam0_scan, "is_metric": np.asarray(sample.is_metric),
+            "T_cam0_scan": sample.T_cam0_scan, "T_cam0_scan_prior": T_prior,
+            "is_metric": np.asarray(sample.is_metric),
             "points": points, "point_mask": mask, "skipped": np.asarray(skipped, np.int32),
             "dataset_id": np.asarray(dataset_id, np.int32),
             "index": np.asarray(index, np.int32), "_built": built}

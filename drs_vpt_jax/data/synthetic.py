@@ -6,9 +6,11 @@ integer seed:
   - "street": a ground plane, building blocks along both sides, poles, cars as boxes.
 The scan (`scan`: by default a map cloud in rooms, a LiDAR sweep in streets) is either
   - a map cloud back-projected from the depth of `map_views` viewpoints near camera 0 looking
-    all around, in a map frame rigidly offset from the world, or
-  - a spinning-LiDAR sweep (360 degrees, `lidar_beams` beams from -25 to +3 degrees) in the
-    sensor's own frame (x forward, y left, z up), 0.4 m above camera 0.
+    all around, or
+  - a spinning-LiDAR sweep (360 degrees, `lidar_beams` beams from -25 to +3 degrees),
+given in the frame of a sensor rigidly mounted on camera 0 as on a real rig (RIGS): a KITTI- or
+nuScenes-like LiDAR (x forward or right, z up, behind and above the camera) or an RGB-D depth
+camera beside the colour one, each mount jittered by up to 2 degrees and 3 cm per scene.
 Images are ray cast with open3d's RaycastingScene: each object has a colour and a checker
 texture in world coordinates, shaded Lambertian under one directional light (plus ambient), so
 the geometry is visible in the image; depth is the z-depth of the same rays. View 0 looks at the
@@ -30,6 +32,17 @@ from drs_vpt_jax.utils.o3d import import_open3d
 DATASET = "synthetic"
 HELD_OUT_START = 1_000_000  # seeds >= this are the held-out split
 
+# T_cam_sensor of each rig (camera: OpenCV, x right, y down, z forward): (R rows, t in metres),
+# rounded from the datasets' calibrations.
+RIGS = {
+    # KITTI's Velodyne (x forward, y left, z up), 0.27 m behind and 0.08 m above camera 2.
+    "kitti": (((0, -1, 0), (0, 0, -1), (1, 0, 0)), (0.0, -0.08, -0.27)),
+    # nuScenes' LIDAR_TOP (x right, y forward, z up), 0.76 m behind, 0.33 m above CAM_FRONT.
+    "nuscenes": (((1, 0, 0), (0, 0, -1), (0, 1, 0)), (0.0, -0.33, -0.76)),
+    # A Kinect-style RGB-D sensor: the depth camera 2.5 cm beside the colour camera.
+    "rgbd": (((1, 0, 0), (0, 1, 0), (0, 0, 1)), (0.025, 0.0, 0.0)),
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
@@ -43,6 +56,13 @@ class SyntheticConfig:
   lidar_steps: int = 1024  # azimuth steps per revolution
   map_views: int = 4
   map_hw: tuple[int, int] = (90, 120)
+  # The scan's sensor mount (a key of RIGS), or "auto": LiDAR sweeps alternate between the
+  # KITTI and nuScenes mounts by seed, map clouds are in the RGB-D depth camera's frame.
+  rig: str = "auto"
+
+  def __post_init__(self):
+    if self.rig != "auto" and self.rig not in RIGS:
+      raise ValueError(f"rig must be 'auto' or one of {sorted(RIGS)}, got {self.rig!r}")
 
 
 @dataclasses.dataclass
@@ -246,14 +266,14 @@ def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sam
     views.append(view)
     poses.append(T)
   scan = config.scan if config.scan != "auto" else ("lidar" if kind == "street" else "map")
+  T_world_scan = T0 @ mount(_rig(config.rig, scan, seed), rng)
   if scan == "lidar":
-    T_world_scan = np.eye(4)
-    T_world_scan[:3, :3] = look_at(np.zeros(3), np.arctan2(T0[1, 2], T0[0, 2]))[:3, :3] @ \
-        np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]])  # LiDAR x forward, y left, z up
-    T_world_scan[:3, 3] = T0[:3, 3] + np.array([0.0, 0.0, 0.4])
     points, normals = r.lidar(T_world_scan, config.lidar_beams, config.lidar_steps)
   else:
-    T_world_scan, points, normals = _map_cloud(r, prims, T0, rng, config)
+    world, world_normals = _map_cloud(r, prims, T0, rng, config)
+    inv = np.linalg.inv(T_world_scan)
+    points = (world @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+    normals = (world_normals @ inv[:3, :3].T).astype(np.float32)
   return make_sample(
       images=np.stack([v[0] for v in views]), intrinsics=np.broadcast_to(K, (config.num_views, 3, 3)),
       T_cam0_cami=relative_to_view0(np.stack(poses)), points=points,
@@ -283,9 +303,28 @@ def _covisible_view(r: Renderer, kind: str, prims, T0, depth0, K, config, rng, a
   return best[1], best[2]
 
 
-def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rig(rig: str, scan: str, seed: int) -> str:
+  if rig != "auto":
+    return rig
+  return ("kitti", "nuscenes")[(seed // 2) % 2] if scan == "lidar" else "rgbd"
+
+
+def mount(rig: str, rng: np.random.Generator, max_deg: float = 2.0, max_m: float = 0.03
+          ) -> np.ndarray:
+  """T_cam_sensor [4, 4] of `rig` (RIGS), rotated about a random axis by up to max_deg and
+  moved by up to max_m on each axis: no two scenes share an exact extrinsic."""
+  from scipy.spatial.transform import Rotation  # noqa: PLC0415
+  R, t = (np.asarray(x, np.float64) for x in RIGS[rig])
+  axis = rng.normal(size=3)
+  jitter = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, max_deg)))
+  T = np.eye(4)
+  T[:3, :3], T[:3, 3] = jitter.as_matrix() @ R, t + rng.uniform(-max_m, max_m, 3)
+  return T
+
+
+def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndarray]:
   """Back-projected depth of `map_views` viewpoints within 1.5 m of camera 0 looking all
-  around, in a map frame rigidly offset from the world."""
+  around: world points [N, 3] and normals [N, 3]."""
   K = _intrinsics(config.map_hw, 90.0)
   clouds, normals = [], []
   low, high = T0[:3, 3] - [1.5, 1.5, 0.2], T0[:3, 3] + [1.5, 1.5, 0.2]
@@ -294,14 +333,7 @@ def _map_cloud(r: Renderer, prims, T0, rng, config) -> tuple[np.ndarray, np.ndar
     _, depth, n = r.view(T, K, config.map_hw, shade=False)
     clouds.append(back_project(depth, K, T))
     normals.append(n[depth > 0])  # row-major, as back_project
-  c, s = np.cos(a := rng.uniform(-np.pi, np.pi)), np.sin(a)
-  T_world_map = np.eye(4)
-  T_world_map[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-  T_world_map[:3, 3] = rng.uniform(-5, 5, 3)
-  world = np.concatenate(clouds)
-  inv = np.linalg.inv(T_world_map)
-  return (T_world_map, (world @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32),
-          (np.concatenate(normals) @ inv[:3, :3].T).astype(np.float32))
+  return np.concatenate(clouds), np.concatenate(normals)
 
 
 class SyntheticScenes:

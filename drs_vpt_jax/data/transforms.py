@@ -9,7 +9,9 @@
     `sample_points` (a fixed budget with a mask; never repeats points).
   - Perturbation: a new scan frame A (points <- A p, T_cam0_scan <- T A^-1), drawn by the
     wide-baseline protocol (translation U(-10, 10) m on camera x and z, yaw U(-pi, pi) about
-    camera y, applied to the camera-frame cloud; eval_protocols.md 2.1) or uniform on SO(3).
+    camera y, applied to the camera-frame cloud; eval_protocols.md 2.1) or uniform on SO(3);
+    the perturbed scan is given in camera 0's frame (the protocol) or in its own sensor's frame
+    (what a user's rig hands over: `perturbation_motion`).
 The adaptive grid size, the scene-scale term and the Sonata structure are built by the model's
 host code (`models/ptv3_host/prepare.py`), which the pipeline receives as a function.
 """
@@ -148,8 +150,30 @@ def move_scan(sample: Sample, A: np.ndarray) -> Sample:
                         normals=normals)
 
 
+SCAN_FRAMES = ("camera", "sensor")
+
+
+def perturbation_motion(P: np.ndarray, T_cam0_scan: np.ndarray, scan_frame: str = "camera"
+                        ) -> np.ndarray:
+  """A [4, 4] (points <- A p) that perturbs a scan by P, a motion in camera 0's frame.
+
+  "camera" (the protocol): the scan is moved into camera 0 and perturbed there, A = P T, so
+  the ground truth becomes P^-1 whatever the rig. "sensor": the scan stays in its sensor's
+  frame (LiDAR x forward and z up, a depth camera's...), moved by the same camera-frame
+  motion, A = T^-1 P T, so the ground truth becomes P^-1 T: the rig's extrinsic perturbed.
+  """
+  T = np.asarray(T_cam0_scan, np.float64)
+  if scan_frame == "camera":
+    return P @ T
+  if scan_frame == "sensor":
+    return np.linalg.inv(T) @ P @ T
+  raise ValueError(f"scan_frame must be one of {SCAN_FRAMES}, got {scan_frame!r}")
+
+
 def perturb_scan(sample: Sample, rng: np.random.Generator, max_translation: float = 10.0,
-                 full_so3: bool = False, max_yaw: float = np.pi) -> Sample:
-  """The protocol's perturbation: the scan becomes P (T p), so the ground truth is P^-1."""
+                 full_so3: bool = False, max_yaw: float = np.pi, scan_frame: str = "camera"
+                 ) -> Sample:
+  """The protocol's perturbation P: the scan becomes P (T p) (ground truth P^-1), or in the
+  sensor's frame T^-1 P T p (ground truth P^-1 T); see perturbation_motion."""
   P = wide_baseline_perturbation(rng, max_translation, full_so3, max_yaw)
-  return move_scan(sample, P @ sample.T_cam0_scan.astype(np.float64))
+  return move_scan(sample, perturbation_motion(P, sample.T_cam0_scan, scan_frame))

@@ -59,6 +59,11 @@ class DRSVPTConfig:
   pyramid: PyramidConfig = PyramidConfig()
   align: AlignConfig = AlignConfig()
   learned_damping: bool = True  # PixLoc's per-level, per-parameter damping; else GN (0)
+  # Stop gradients at the refinement's start (the head's pose T_init), so that L_reproj trains
+  # the pyramids and damping only and the head learns from its own terms (as PixLoc, whose
+  # start is given). Off in the paper's recipe; on for short budgets, where the unrolled
+  # solver's gradient from a far-off start swamps the head's (benchmarks/RESULTS.md).
+  detach_start: bool = False
   num_point_tokens: int = 5000  # host side: `prepare_scan(num_tokens=...)`
   token_order: str = "hilbert"
   dtype: Any = jnp.float32  # compute dtype of the encoder (see with_compute_dtype)
@@ -266,7 +271,7 @@ class DRSVPT(nn.Module):
       levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
                                               image_weights)]
       grid_hw = (image_hw[0] // PATCH, image_hw[1] // PATCH)
-      start = T_init
+      start = jax.lax.stop_gradient(T_init) if c.detach_start else T_init
       if T_start is not None:
         start = T_start if use_start is None else jnp.where(use_start[:, None, None], T_start,
                                                               T_init)

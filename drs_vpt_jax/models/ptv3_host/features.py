@@ -2,9 +2,13 @@
 
 Sonata was pretrained on concat[coord (3), colour (3, in [0, 1]), normal (3)]. DRS-VPT scans
 carry no colour, and the paper normalises coordinates by the scene scale. Choices:
-  - coord: Sonata's CenterShift (x, y to the bounding-box centre, z minimum to 0), divided by the
-    scene scale s = mean distance of the points from their centroid; log(s) is returned for the
-    model's zero-initialised scale gate (paper, "Encoding Images and Point Clouds");
+  - coord: the scan-frame coordinates divided by the scene scale s = mean distance of the
+    points from their centroid; log(s) is returned for the model's zero-initialised scale gate
+    (paper, "Encoding Images and Point Clouds"). Sonata's pretraining also applied CenterShift
+    (x, y to the bounding-box centre, z minimum to 0); DRS-VPT must not: the scan pose head
+    predicts where the scan frame's origin lies in the camera, and a centred input hides that
+    origin (the perturbation's translation becomes unobservable, benchmarks/RESULTS.md,
+    "Registration learnt");
   - colour: zeros. With the stem kept at 9 inputs this is exactly "dropping the colour columns of
     the stem" (SpatialLM's adaptation) while the pretrained stem stays loadable unchanged;
   - normal: estimated with open3d (k nearest neighbours, default 16) and oriented towards the
@@ -43,8 +47,6 @@ def sonata_features(coord: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray,
   coord = np.asarray(coord, np.float64)
   if coord.shape != np.shape(normals):
     raise ValueError(f"coord {coord.shape} and normals {np.shape(normals)} differ in shape")
-  lo, hi = coord.min(0), coord.max(0)
-  centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
   scale = scene_scale(coord)
-  feat = np.concatenate([(coord - centre) / scale, np.zeros_like(coord), normals], 1)
+  feat = np.concatenate([coord / scale, np.zeros_like(coord), normals], 1)
   return feat.astype(np.float32), float(np.log(scale))
