@@ -1,6 +1,6 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
 # make test-fast  the same without the slow tests (training subprocesses, TPU compile): the edit loop
-# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~10 min)
+# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~15 min)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python

@@ -4,8 +4,9 @@ r"""Training configs: the paper's mix (`full`) and the embedded synthetic defaul
   python -m drs_vpt_jax.train --config configs/mix.py:full --workdir gs://bucket/run \
       --config.init.mapanything=weights/ma_v1 --config.init.sonata=weights/sonata
 
-`synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points and an
-easy perturbation: yaw within 20 degrees and 1 m on the camera's x-z plane) and, with no
+`synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points, scans
+in their sensor's frame and an easy perturbation: yaw within 20 degrees and 1 m on the
+camera's x-z plane, 1,500 steps in about 15 minutes) and, with no
 pretrained weights here, trains the image encoder too (Sonata stays fixed, see below); its
 reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py).
 `full` is the paper's recipe: ViT-L + Sonata + the 24-block trunk initialised from MapAnything
@@ -38,6 +39,7 @@ def _base() -> ml_collections.ConfigDict:
                  weight_decay=0.05, clip_norm=1.0, frozen=[r"^encoder/"],
                  groups=[[r"^sonata/", 0.1], [r"^trunk/pairs_", 0.5]])
   c.loss = dict(criterion="l2", confidence_alpha=0.2, pointmap_weight=10.0, reproj_weight=1.0,
+                scan_pose_weight=1.0,
                 reprojection=dict(clamp=50.0, gate=True, success_factor=3.0, min_points=10,
                                   depth_weight=0.0))
   c.mesh = dict(data=-1, fsdp=1, rules=())
@@ -78,6 +80,7 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # initialisation (its backward would be 2/3 of the CPU step; its random features still
   # describe local geometry, and the fusion, trunk and point pyramid above it train).
   c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
+                                           "detach_start": True,
                                            "align": {"batch_mode": "vmap"}})
   scenes = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
                 map_views=3, map_hw=(45, 60))
@@ -90,13 +93,17 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   c.data.grid_size = 0.1
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
                                          size=64)},
-                every=600, batches=32, batch_size=2)
+                every=500, batches=32, batch_size=2)
   # The paper's pixel loss rewards pushing a misaligned scan away from the camera (its image
   # shrinks, and every residual with it); the depth term removes that drift (align/loss.py).
   c.loss.reprojection.depth_weight = 1.0
-  c.optim = dict(lr=1e-3, warmup_steps=100, total_steps=1200, min_lr_ratio=0.05,
+  c.optim = dict(lr=1e-3, warmup_steps=100, total_steps=1500, min_lr_ratio=0.05,
                  weight_decay=0.05, clip_norm=1.0, frozen=[], groups=[])
-  c.train.update(steps=1200, log_every=25, checkpoint_every=400, keep=2)
+  # The unrolled solver's gradient from a far-off start swamped the head's own terms (the
+  # head then learnt nothing, benchmarks/RESULTS.md): the head learns from its terms, the
+  # refinement from L_reproj, half of it started near the truth (PixLoc's training starts).
+  c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2,
+                 gt_starts=dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0))
 
 
 # `full` per TPU chip, from ahead-of-time compiles of its train step (python -m drs_vpt_jax.aot;

@@ -10,7 +10,7 @@ the scan's voxels through T_cam0_scan give the cloud's point map. Choices the pa
     such as KITTI, still has a scale); z~ is the same over the predictions at the same points;
   - each term is a mean over the valid pixels / points of a view (rays: all pixels), summed over
     views, then averaged over the batch; the scan pose (Q^P, t~^P) joins the rotation and
-    translation terms as one more "view";
+    translation terms as one more "view" (weighted by `scan_pose_weight`, 1 in the paper);
   - the criterion on a residual vector r is the paper's ||r||_2 ("l2"), or MapAnything V1's
     Barron loss 3 ((|r / c|^2 / 1.5 + 1)^(1/4) - 1) with c = 0.05 ("barron");
   - the confidence term C err - alpha log C uses alpha = 0.2 (MapAnything), for the image point
@@ -39,6 +39,8 @@ class LossConfig:
   confidence_alpha: float = 0.2
   pointmap_weight: float = 10.0
   reproj_weight: float = 1.0
+  # The scan pose's share of L_rot and L_translation (1: the paper, one more "view").
+  scan_pose_weight: float = 1.0
   reprojection: ReprojectionLossConfig = ReprojectionLossConfig()
 
   def __post_init__(self):
@@ -112,10 +114,12 @@ def geometry_losses(out, gt: GroundTruth, config: LossConfig) -> dict[str, Array
   rays = jnp.sum(jnp.mean(criterion(v.rays - gt.rays, config), (2, 3)), 1)
   quat = jnp.concatenate([v.quat, s.quat[:, None]], 1)
   quat_gt = jnp.concatenate([gt.quat, gt.scan_quat[:, None]], 1)
-  rot = jnp.sum(jnp.minimum(criterion(quat - quat_gt, config), criterion(quat + quat_gt, config)), 1)
+  weight = jnp.asarray([1.0] * v.quat.shape[1] + [config.scan_pose_weight])
+  rot = jnp.minimum(criterion(quat - quat_gt, config), criterion(quat + quat_gt, config))
+  rot = jnp.sum(weight * rot, 1)
   t = jnp.concatenate([v.t_tilde, s.t_tilde[:, None]], 1)
   t_gt = jnp.concatenate([gt.t, gt.scan_t[:, None]], 1)
-  translation = jnp.sum(criterion(norm(t, z_pred) - norm(t_gt, z), config), 1)
+  translation = jnp.sum(weight * criterion(norm(t, z_pred) - norm(t_gt, z), config), 1)
   depth_err = criterion(f_log(norm(v.depth, z_pred)[..., None]) - f_log(norm(gt.depth, z)[..., None]),
                         config)
   lpm_err = criterion(f_log(norm(v.local_points, z_pred)) - f_log(norm(gt.local, z)), config)

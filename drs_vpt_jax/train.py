@@ -184,6 +184,8 @@ def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: 
   rows = []
   for batch in batches:
     poses = jax.tree.map(np.asarray, poses_fn(params, jax.tree.map(jnp.asarray, batch)))
+    rank = {"truth": 0, "prior": 1, "head": 2}  # jit returns dicts sorted by key
+    poses = {k: poses[k] for k in sorted(poses, key=lambda k: (rank.get(k, 3), k))}
     for b in range(len(poses["truth"])):
       if len(rows) < scenes:
         rot, trans = (np.asarray(e) for e in geo.pose_error(
