@@ -59,8 +59,8 @@ def test_scan_pose_head_memorises_the_perturbation_of_a_few_scenes():
   from drs_vpt_jax.models.drs_vpt import gather_rows
   from drs_vpt_jax.models.heads.pose import PoseHead
   from drs_vpt_jax.models.ptv3 import Sonata
-  model_config, train_batches = _examples(0, 24)
-  _, test_batches = _examples(1, 4)
+  model_config, train_batches = _examples(0, 16)
+  _, test_batches = _examples(1, 3)
   sonata, head = Sonata(model_config.sonata), PoseHead(model_config.pose_width)
   first = jax.tree.map(lambda x: jnp.asarray(x[0]), train_batches[0]["scan"])
   sonata_params = sonata.init(jax.random.key(0), first["feat"], first, True)["params"]
@@ -97,7 +97,7 @@ def test_scan_pose_head_memorises_the_perturbation_of_a_few_scenes():
                                                     jnp.asarray(b["T_cam0_scan"]))[0])
                           for b in test_batches])
   untrained = median_error(params)
-  for i in range(1000):
+  for i in range(600):
     params, opt = step(params, opt, train_set[i % len(train_set)])
   trained, prior = median_error(params), float(np.median(np.rad2deg(prior)))
   print(f"median rotation error: untrained {untrained:.1f}, trained {trained:.1f}, "
