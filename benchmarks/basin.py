@@ -41,10 +41,11 @@ def start_poses(T_gt: np.ndarray, rot_deg: float, trans_m: float, rng: np.random
 
 
 def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """(rotation deg, translation m) [B] of poses T against T_gt."""
+  """(rotation deg, translation m) [B] of poses T against T_gt, as the training evaluation
+  (geo.pose_error): geodesic angle of R R_gt^T and |t - t_gt|."""
+  from drs_vpt_jax.evaluation.metrics import geodesic_deg  # noqa: PLC0415
   dR = np.einsum("bij,bkj->bik", T[:, :3, :3], T_gt[:, :3, :3])
-  cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-  return np.rad2deg(np.arccos(cos)), np.linalg.norm(T[:, :3, 3] - T_gt[:, :3, 3], axis=-1)
+  return geodesic_deg(dR), np.linalg.norm(T[:, :3, 3] - T_gt[:, :3, 3], axis=-1)
 
 
 def classical_refine(batch: dict, T_start: np.ndarray, e: int) -> np.ndarray:

@@ -21,9 +21,10 @@ import numpy as np
 
 
 def pose_errors(T: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
-  dR = T[:3, :3] @ T_ref[:3, :3].T
-  angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
-  return {"rot_deg": float(angle), "trans_m": float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3]))}
+  """Geodesic rotation error (deg) and |t - t_ref| (m, at the LiDAR origin's image)."""
+  from drs_vpt_jax.evaluation.metrics import geodesic_deg  # noqa: PLC0415
+  return {"rot_deg": float(geodesic_deg(T[:3, :3] @ T_ref[:3, :3].T)),
+          "trans_m": float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3]))}
 
 
 def main():
@@ -54,6 +55,8 @@ def main():
                      "refined": pose_errors(r.T_cam0_scan, T_ref),
                      "synthetic_mount": pose_errors(mount, T_ref),
                      "identity": pose_errors(np.eye(4), T_ref), "failed": r.failed}
+    if not rows:
+      raise SystemExit(f"kitti_frames: no training/calib/*.txt in {folder}")
     summary = {pose: {f"{m}_{stat}": float(f(np.array([row[pose][m] for row in rows.values()])))
                       for m in ("rot_deg", "trans_m")
                       for stat, f in (("median", np.median), ("max", np.max))}
