@@ -274,7 +274,7 @@ class DRSVPT(nn.Module):
       start = jax.lax.stop_gradient(T_init) if c.detach_start else T_init
       if T_start is not None:
         start = T_start if use_start is None else jnp.where(use_start[:, None, None], T_start,
-                                                              T_init)
+                                                              start)
       alignment = refine(start, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
                          damping, level_pixel_maps(grid_hw, c.pyramid.levels, PATCH))
     return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
