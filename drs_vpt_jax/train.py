@@ -149,9 +149,8 @@ def registration_errors(out, batch: dict) -> dict[str, jax.Array]:
   points, valid = batch["scan"]["coord_0"], batch["scan"]["valid_0"]
   uv_gt, seen = geo.project(geo.transform(T_gt, points), K, image_hw)
   seen = seen & valid
-  poses = {"head": out.T_init} | {f"level_{i}": T for i, T in enumerate(out.alignment.T_levels)}
-  if "T_cam0_scan_prior" in batch:  # the no-learning answer: the unperturbed extrinsic
-    poses = {"prior": batch["T_cam0_scan_prior"]} | poses
+  poses = registration_poses(out, batch)
+  del poses["truth"]
   errors = {}
   for name, T in poses.items():
     rot, trans = geo.pose_error(T, T_gt)
@@ -171,7 +170,7 @@ def registration_poses(out, batch: dict) -> dict[str, jax.Array]:
   if "T_cam0_scan_prior" in batch:
     poses["prior"] = batch["T_cam0_scan_prior"]
   return poses | {"head": out.T_init} | {
-      f"level {i}": T for i, T in enumerate(out.alignment.T_levels)}
+      f"level_{i}": T for i, T in enumerate(out.alignment.T_levels)}
 
 
 def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: int = 4
@@ -183,6 +182,8 @@ def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: 
                                  os.path.join(workdir, "curves.png"))]
   rows = []
   for batch in batches:
+    if len(rows) >= scenes:
+      break
     poses = jax.tree.map(np.asarray, poses_fn(params, jax.tree.map(jnp.asarray, batch)))
     rank = {"truth": 0, "prior": 1, "head": 2}  # jit returns dicts sorted by key
     poses = {k: poses[k] for k in sorted(poses, key=lambda k: (rank.get(k, 3), k))}

@@ -25,7 +25,7 @@ def test_write_pictures_draws_curves_and_one_row_per_scene(tmp_path):
   moved[:, 0, 3] = 0.5
 
   def poses_fn(params, b):  # keys come back sorted, as from jit
-    return {"head": moved, "level 0": eye, "prior": moved, "truth": eye}
+    return {"head": moved, "level_0": eye, "prior": moved, "truth": eye}
 
   paths = train.write_pictures(str(tmp_path), poses_fn, None, [batch], scenes=2)
   assert [p.rsplit("/", 1)[1] for p in paths] == ["curves.png", "registrations.png"]
