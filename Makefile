@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # torch extra from pulling a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install test test-fast train demo bench clean
+.PHONY: install test test-fast train demo demo-features bench clean
 
 install: $(STAMP)
 
@@ -32,7 +32,12 @@ train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
 	    --workdir out/train_synthetic
 
+# A rendered street: its LiDAR sweep aligned to the image by the classical mode (out/demo).
 demo: $(STAMP)
+	$(PY) -m drs_vpt_jax.calibration_demo --out out/demo
+
+# The feature-metric refinement on a synthetic feature pyramid (out/align_demo).
+demo-features: $(STAMP)
 	$(PY) -m drs_vpt_jax.align.demo --out=out/align_demo
 
 bench: $(STAMP)

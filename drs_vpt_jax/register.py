@@ -16,9 +16,14 @@ Writes DIR/pose.json (T_cam0_scan, the raw head's T_init, per-level poses; with 
 pose, its rotation and translation errors) and pictures: overlay.png (the scan on image 0
 coloured by depth, before and after refinement), similarity.png (a query point's feature
 similarity at each pyramid level, its reference location ringed), features.png (PCA of the
-image features and of the projected point features per level) and confidence.png. Bad input
-(an empty or NaN scan, a bad image size or intrinsics, a missing checkpoint) exits non-zero
-with a message; a non-finite pose is never written.
+image features and of the projected point features per level) and confidence.png. The verdict
+(registered or failed, and the errors against --calib's reference) goes to the terminal.
+
+Exit status: 0 registered; 2 nothing written: bad input (an empty or NaN scan, a bad image
+size or intrinsics, a missing checkpoint), a scan that does not project into the image (at the
+classical mode's initial guess, or at the learned mode's result), or too few scan edge points
+in view for the classical mode; 3 the registration failed (pose.json is written, marked
+"failed", holding the pose the solver kept). A non-finite pose is never written.
 """
 
 from __future__ import annotations
@@ -50,6 +55,16 @@ class Result(NamedTuple):
   image_features: list  # [h, w, D] per level
   point_features: list  # [K, D] per level
   confidences: dict  # name -> [h, w] map
+
+
+def attach_values(argv: Sequence[str], options: Sequence[str] = ("--intrinsics",)) -> list[str]:
+  """`--intrinsics -721.5,...` as `--intrinsics=-721.5,...`: argparse takes a value that starts
+  with '-' and is not a plain number for an option."""
+  argv, out = list(argv), []
+  while argv:
+    arg = argv.pop(0)
+    out.append(f"{arg}={argv.pop(0)}" if arg in options and argv else arg)
+  return out
 
 
 def parse_intrinsics(text: str) -> np.ndarray:
@@ -102,6 +117,10 @@ def run_learned(args, images, intrinsics, scan) -> Result:
     registrar = Registrar.from_params(args.params, args.preset)
   else:
     raise ValueError("--mode learned needs --checkpoint DIR or --params DIR")
+  if registrar.trained_on == ("synthetic",):
+    print(f"warning: {args.checkpoint} was trained on synthetic scenes only; on real data it is "
+          "a smoke test of the pipeline, not a calibration (README, 'make train')",
+          file=sys.stderr)
   r = registrar.register(images, intrinsics, scan)
   confidences = {"point-map confidence W^X": np.log(r.confidence[0])} | {
       f"W_I level {i}": w for i, w in enumerate(r.image_weights)}
@@ -114,7 +133,13 @@ def run_classical(args, images, intrinsics, scan, T_init) -> Result:
   if T_init is None:
     raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
                      "--init-pose")
-  r = classical.register_classical(images[0], intrinsics[0], scan, T_init)
+  check_in_view(scan, T_init, intrinsics[0], images.shape[1:3], "the initial guess")
+  config = classical.ClassicalConfig()
+  r = classical.register_classical(images[0], intrinsics[0], scan, T_init, config)
+  if len(r.points) < config.min_edge_points:
+    raise ValueError(f"--mode classical: {len(r.points)} scan depth-edge points in view under "
+                     f"the initial guess, fewer than the {config.min_edge_points} it needs (a "
+                     "scan with few depth discontinuities, or one that barely overlaps the image)")
   h, w = images.shape[1:3]
   maps = [f[:h * f.shape[0] // r.image_features[-1].shape[0],
             :w * f.shape[1] // r.image_features[-1].shape[1]] for f in r.image_features]
@@ -124,6 +149,29 @@ def run_classical(args, images, intrinsics, scan, T_init) -> Result:
       "edge map (full resolution)": classical.edge_strength(classical.grayscale(images[0]), 1.0)}
   return Result(images[0], intrinsics[0], r.points, T_init, r.T_cam_scan, r.T_stages, r.failed,
                 maps, targets, confidences)
+
+
+def check_in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+                  pose: str) -> None:
+  """ValueError when no point of the scan projects into the image under T (at `pose`)."""
+  from drs_vpt_jax.align.classical import in_view  # noqa: PLC0415
+  if not in_view(np.asarray(points, np.float64), T, K, image_hw).any():
+    raise ValueError(f"the scan does not project into the image under {pose} (no point in front "
+                     "of the camera and inside the image): check the intrinsics, the pose and "
+                     "that the scan and the image overlap; nothing written")
+
+
+def verdict(record: dict) -> str:
+  """One line for the terminal: registered or failed, and the errors against the reference."""
+  text = "FAILED: the refinement's solve failed, pose.json holds the pose it kept" if (
+      record["failed"]) else "registered"
+  errors = record.get("errors")
+  if errors:
+    last = list(errors)[-1]
+    text += (f"; against the reference: start {errors['init']['rot_deg']:.2f} deg "
+             f"{errors['init']['trans_m']:.3f} m -> {last} {errors[last]['rot_deg']:.2f} deg "
+             f"{errors[last]['trans_m']:.3f} m")
+  return text
 
 
 def pose_record(result: Result, T_ref: np.ndarray | None) -> dict:
@@ -232,11 +280,14 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  args = parser().parse_args(argv)
+  args = parser().parse_args(attach_values(sys.argv[1:] if argv is None else argv))
   try:
     images, intrinsics, scan, T_ref, T_guess = load_inputs(args)
     result = (run_classical(args, images, intrinsics, scan, T_guess) if args.mode == "classical"
               else run_learned(args, images, intrinsics, scan))
+    if args.mode == "learned":
+      check_in_view(result.voxels, result.T_final, result.K, result.image.shape[:2],
+                    "the registered pose")
     record = pose_record(result, T_ref)
   except (ValueError, BadSample, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
@@ -246,8 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     json.dump(record, f, indent=1)
   paths = write_pictures(args.out, result, T_ref)
   print(json.dumps({"pose": os.path.join(args.out, "pose.json"), "pictures": paths,
-                    "errors": record.get("errors")}, indent=1))
-  return 0
+                    "failed": record["failed"], "errors": record.get("errors")}, indent=1))
+  print(verdict(record), file=sys.stderr)
+  return 3 if record["failed"] else 0
 
 
 if __name__ == "__main__":

@@ -69,9 +69,13 @@ def check_views(images: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray,
   v, h, w = images.shape[:3]
   if h < transforms.PATCH or w < transforms.PATCH:
     raise ValueError(f"images: {h} x {w} is smaller than one {transforms.PATCH}-pixel patch")
-  if intrinsics.shape != (v, 3, 3) or not np.all(np.isfinite(intrinsics)):
-    raise ValueError(f"intrinsics: expected finite [{v}, 3, 3] for {v} views, got "
-                     f"{intrinsics.shape}")
+  if intrinsics.shape != (v, 3, 3):
+    raise ValueError(f"intrinsics: expected [{v}, 3, 3] for {v} views, got {intrinsics.shape}")
+  if not np.all(np.isfinite(intrinsics)):
+    names = {(0, 0): "fx", (1, 1): "fy", (0, 2): "cx", (1, 2): "cy"}
+    bad = [f"view {a} {names.get((i, j), f'K[{i},{j}]')}={intrinsics[a, i, j]}"
+           for a, i, j in zip(*np.nonzero(~np.isfinite(intrinsics)))]
+    raise ValueError(f"intrinsics: not finite: {', '.join(bad)}")
   fx, fy, cx, cy = (intrinsics[:, 0, 0], intrinsics[:, 1, 1], intrinsics[:, 0, 2],
                     intrinsics[:, 1, 2])
   if np.any(fx <= 0) or np.any(fy <= 0) or np.any(np.maximum(fx, fy) > 100 * max(h, w)):
@@ -105,6 +109,7 @@ class Registrar:
     self.max_points, self.seed, self.grid_size = max_points, seed, grid_size
     self.point_buckets = tuple(sorted(point_buckets))
     self.programs: dict[tuple, Any] = {}
+    self.trained_on: tuple[str, ...] = ()  # source kinds of the training run (from_checkpoint)
     self._builders = {b: ScanBuilder(config.num_point_tokens, config.token_order, grid_size,
                                      caps=worst_case_caps(b)) for b in self.point_buckets}
     self._measure = dataclasses.replace(self._builders[self.point_buckets[0]], caps=None)
@@ -131,7 +136,10 @@ class Registrar:
                                 + list(transforms.aspect_sizes(long_side))))
     kwargs = {"grid_size": cfg["data"].get("grid_size"), "image_sizes": sizes,
               "max_points": cfg["data"]["pipeline"]["point_budget"]} | kwargs
-    return cls(config, params, **kwargs)
+    registrar = cls(config, params, **kwargs)
+    registrar.trained_on = tuple(sorted({spec.get("kind", name)
+                                         for name, spec in cfg["data"]["sources"].items()}))
+    return registrar
 
   @classmethod
   def from_params(cls, directory: str, preset: str = "full", overrides: dict | None = None,

@@ -24,7 +24,7 @@ import os
 import time
 from typing import Any
 
-from absl import app, flags
+from absl import flags
 import jax
 import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec as P
@@ -41,7 +41,9 @@ from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, worst_case_caps
 from drs_vpt_jax.models.vit import normalize
 from drs_vpt_jax.optim import OptimConfig, make_optimizer
+from drs_vpt_jax.utils import cli
 from drs_vpt_jax.utils.config import replace_nested
+from drs_vpt_jax.utils.progress import Progress
 
 log = logging.getLogger("drs_vpt_jax.train")
 
@@ -83,7 +85,7 @@ def init_params(cfg, model_config, rng) -> dict:
   sources = {k: load_params(v)[0] for k, v in cfg.init.items() if v}
   if sources:
     params, provenance = combine.combine(jax.tree.map(np.asarray, params), **sources)
-    log.info("initialised from %s", combine.summarize(params, provenance))
+    print(f"initialised from {combine.summarize(params, provenance)}", flush=True)
   return params
 
 
@@ -255,6 +257,29 @@ def step_flops(model_config, state, batch, loss_config) -> float:
   return float((cost[0] if isinstance(cost, list) else cost)["flops"])
 
 
+def throughput(steps_per_s: float, cfg, flops: float) -> dict[str, float]:
+  """steps/s, examples/s, FLOP/s (and the MFU if the config gives the chip's peak)."""
+  rates = {"steps_per_s": steps_per_s, "flops_per_s": steps_per_s * flops,
+           "examples_per_s": steps_per_s * cfg.data.pipeline.batch_size * jax.process_count()}
+  if cfg.train.peak_flops_per_device:
+    rates["mfu"] = rates["flops_per_s"] / (cfg.train.peak_flops_per_device * jax.device_count())
+  return rates
+
+
+def compile_step(step_fn, state: dict, batch: dict, cfg):
+  """The jitted train step compiled before its first call, saying what and how long."""
+  b, v, h, w = batch["images"].shape[:4]
+  cache = jax.config.jax_compilation_cache_dir
+  print(f"compiling the train step: {cfg.model.preset} preset, batch {b} x {v} view(s) of "
+        f"{h} x {w}, {cfg.data.pipeline.point_budget} scan points, on {jax.device_count()} "
+        f"{jax.devices()[0].platform} device(s). Seconds if the compile cache ({cache}) holds "
+        "it; else minutes (tiny preset on 2 CPU cores: about 1 min)", flush=True)
+  start = time.perf_counter()
+  compiled = step_fn.lower(state, batch).compile()
+  print(f"compiled in {time.perf_counter() - start:.0f} s", flush=True)
+  return compiled
+
+
 def make_state(params: Any, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
   """The train state: step, params, optimizer state and the step's RNG key data."""
   return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
@@ -334,39 +359,38 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   writer = MetricWriter(workdir)
   untrained_path = os.path.join(workdir, "eval_untrained.json")
   if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
+    print(f"evaluating the untrained model on {sum(len(b) for _, b in evals)} held-out batches "
+          "(the first one compiles the evaluation program)", flush=True)
     untrained = evaluate(eval_fn, state["params"], evals)
+    print(f"held-out registration, untrained:\n{report(untrained)}", flush=True)
     writer.write(0, untrained)
     with open(untrained_path, "w") as f:  # the baseline a trained model must beat
       json.dump(untrained, f, indent=1)
   config_json = json.loads(cfg.to_json())
   flops, bad_in_a_row, last_eval = None, 0, {}
-  timer, done_at_timer = time.perf_counter(), int(state["step"])
+  progress = Progress(int(state["step"]), cfg.train.steps)
   for step in range(int(state["step"]), cfg.train.steps):
     batch = parallel.global_batch(next(data_iter), mesh)
     if flops is None:
+      step_fn = compile_step(step_fn, state, batch, cfg)
       flops = step_flops(model_config, state, batch, loss_config)
+      progress.restart()
     state, metrics = step_fn(state, batch)
     bad_in_a_row = 0 if bool(metrics["update_ok"]) else bad_in_a_row + 1
     if bad_in_a_row >= cfg.train.nan_limit:
       raise FloatingPointError(f"{bad_in_a_row} non-finite steps in a row at step {step + 1}")
     done = step + 1
     if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-      elapsed = time.perf_counter() - timer
-      rate = (done - done_at_timer) / max(elapsed, 1e-9)
-      scalars = {k: float(v) for k, v in metrics.items()}
-      scalars |= {"steps_per_s": rate, "examples_per_s": rate * cfg.data.pipeline.batch_size
-                  * jax.process_count(), "flops_per_s": rate * flops}
-      if cfg.train.peak_flops_per_device:
-        scalars["mfu"] = scalars["flops_per_s"] / (cfg.train.peak_flops_per_device
-                                                   * jax.device_count())
+      rate = progress.rate(done)
+      scalars = {k: float(v) for k, v in metrics.items()} | throughput(rate, cfg, flops)
       writer.write(done, scalars)
-      print(f"step {done:6d}  loss {scalars['loss']:.4f}  reproj {scalars['reproj']:.3f}  "
-            f"rot {scalars['rot']:.3f}  grad {scalars['grad_norm']:.2f}  "
-            f"lr {scalars['lr']:.2e}  {rate:.2f} steps/s", flush=True)
-      timer, done_at_timer = time.perf_counter(), done
+      print(progress.line(done, f"loss {scalars['loss']:.4f}  reproj {scalars['reproj']:.3f}  "
+                          f"rot {scalars['rot']:.3f}  grad {scalars['grad_norm']:.2f}  "
+                          f"lr {scalars['lr']:.2e}", rate), flush=True)
     if evals and (done % cfg.eval.every == 0 or done == cfg.train.steps):
       last_eval = evaluate(eval_fn, state["params"], evals)
       writer.write(done, last_eval)
+      print(f"held-out registration at step {done}:\n{report(last_eval)}", flush=True)
     if done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps:
       proxy = {"eval_loss_proxy": float(np.mean([v for k, v in last_eval.items()
                                                  if k.endswith("trans_m_median")] or [0.0]))}
@@ -405,14 +429,23 @@ def report(results: dict[str, float]) -> str:
 
 def main(argv):
   del argv
+  cli.quiet_logs()
+  if not jax.config.jax_compilation_cache_dir:  # a rerun or a resumed run starts in seconds
+    jax.config.update("jax_compilation_cache_dir", DEFAULT_CACHE)
   parallel.initialize()
-  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
   results = train(flags.FLAGS.config, flags.FLAGS.workdir)
   if results and jax.process_index() == 0:
     print(report(results), flush=True)
 
 
+DEFAULT_CACHE = os.path.expanduser("~/.cache/drs_vpt_jax/xla")
+FLAGS_HELP = """\
+  --config FILE[:VARIANT]  the config file (default configs/mix.py:synthetic)
+  --workdir DIR        checkpoints, metrics.jsonl, TensorBoard files, curves.png (default out/train)"""
+
 if __name__ == "__main__":  # flags are defined here so that importing train defines none
   config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic", "Training config.")
   flags.DEFINE_string("workdir", "out/train", "Checkpoints, metrics and logs.")
-  app.run(main)
+  cli.run(main, __doc__, "configs/mix.py:synthetic", FLAGS_HELP,
+          "python -m drs_vpt_jax.train --config configs/mix.py:synthetic --workdir out/x "
+          "--config.train.steps=3000 --config.optim.lr=5e-4")

@@ -171,3 +171,20 @@ def stack(images: list[np.ndarray], gap: int = 6) -> np.ndarray:
     canvas.paste(Image.fromarray(np.asarray(im, np.uint8)), (0, y))
     y += im.shape[0] + gap
   return np.asarray(canvas)
+
+
+def colour_bar(height: int, value_range: tuple[float, float], label: str, width: int = 18,
+               ticks: int = 5) -> np.ndarray:
+  """A vertical bar of `colormap` (near = bottom) with `ticks` values and a label, uint8 RGB."""
+  lo, hi = value_range
+  ramp = colormap(np.linspace(1.0, 0.0, height))[:, None].repeat(width, 1)
+  canvas = Image.new("RGB", (width + 56, height + 16), (255, 255, 255))
+  canvas.paste(Image.fromarray(ramp), (0, 16))
+  draw = ImageDraw.Draw(canvas)
+  draw.text((0, 2), label, fill=(0, 0, 0))
+  for k in range(ticks):
+    y = 16 + round(k * (height - 1) / (ticks - 1))
+    draw.line([(width, y), (width + 4, y)], fill=(0, 0, 0))
+    draw.text((width + 7, min(y - 5, height + 4)), f"{hi - k * (hi - lo) / (ticks - 1):.1f}",
+              fill=(0, 0, 0))
+  return np.asarray(canvas)

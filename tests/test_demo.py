@@ -47,3 +47,15 @@ def test_config_typos_are_rejected():
   cfg.align.num_itres = 3
   with pytest.raises(TypeError, match="num_itres"):
     configs_from_dict(cfg)
+
+
+def test_calibration_demo_aligns_a_rendered_street(tmp_path):
+  """`make demo`: the classical mode from a 1-2 deg / 10-20 cm start on a rendered sweep."""
+  from drs_vpt_jax import calibration_demo
+  assert calibration_demo.main(["--out", str(tmp_path)]) == 0
+  with open(os.path.join(tmp_path, "result.json")) as f:
+    result = json.load(f)
+  assert result["truth"]["rot_deg"] < 1e-3 and result["start"]["rot_deg"] >= 1.0
+  assert result["classical"]["rot_deg"] < result["start"]["rot_deg"] and not result["failed"]
+  picture = np.asarray(Image.open(result["png"]))
+  assert picture.shape[0] > 3 * 256 and picture.shape[1] > 832 and picture.std() > 10

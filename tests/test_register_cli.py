@@ -40,11 +40,19 @@ def _check_outputs(out):
 
 
 def test_learned_mode_on_kitti(tmp_path, tiny_checkpoint, capsys):
-  assert register.main(_args(tmp_path / "out", checkpoint=tiny_checkpoint)) == 0
+  """As a user reads it: the files, the warning about a synthetic-only checkpoint, the verdict
+  on the terminal and the exit status that follows it."""
+  code = register.main(_args(tmp_path / "out", checkpoint=tiny_checkpoint))
   record = _check_outputs(tmp_path / "out")
-  printed = json.loads(capsys.readouterr().out)
+  assert code == (3 if record["failed"] else 0)
+  out, err = capsys.readouterr()
+  printed = json.loads(out)
   assert printed["pose"].endswith("pose.json") and len(printed["pictures"]) == 4
+  assert printed["failed"] == record["failed"]
   assert record["image_hw_solver"][1] == 70  # the checkpoint's long side
+  assert "trained on synthetic scenes only" in err
+  assert ("FAILED" if record["failed"] else "registered") in err
+  assert "against the reference: start" in err
 
 
 def _write_scan(path, points):
@@ -100,3 +108,60 @@ def test_classical_mode_refines_a_perturbed_calibration(tmp_path):
   errors = record["errors"]
   final = errors[f"level_{len(record['T_levels']) - 1}"]
   assert errors["init"]["rot_deg"] > 0.9 and final["rot_deg"] < errors["init"]["rot_deg"]
+
+
+def test_learned_pose_that_sees_no_point_exits_2(tmp_path, tiny_checkpoint, capsys, monkeypatch):
+  from drs_vpt_jax.registrar import Registrar
+  real = Registrar.register
+  away = np.diag([1.0, -1.0, -1.0, 1.0]).astype(np.float32)  # 180 deg about x: the scan behind
+  monkeypatch.setattr(Registrar, "register", lambda self, *a: real(self, *a)._replace(
+      T_cam0_scan=away, T_levels=np.tile(away, (3, 1, 1))))
+  assert register.main(_args(tmp_path / "out", checkpoint=tiny_checkpoint)) == 2
+  assert "does not project into the image under the registered pose" in capsys.readouterr().err
+  assert not os.path.exists(tmp_path / "out")
+
+
+def test_failed_registration_exits_3_and_says_so(tmp_path, tiny_checkpoint, capsys, monkeypatch):
+  from drs_vpt_jax.registrar import Registrar
+  real = Registrar.register
+  monkeypatch.setattr(Registrar, "register",
+                      lambda self, *a: real(self, *a)._replace(failed=True))
+  assert register.main(_args(tmp_path / "out", checkpoint=tiny_checkpoint)) == 3
+  assert "FAILED" in capsys.readouterr().err
+  assert json.load(open(tmp_path / "out" / "pose.json"))["failed"] is True
+
+
+def test_classical_scan_behind_the_camera_exits_2_before_writing(tmp_path, capsys):
+  from drs_vpt_jax.data.kitti import read_calibration
+  _, T_true = read_calibration(FRAME["calib"], 2)
+  np.savetxt(tmp_path / "behind.txt", np.diag([-1.0, 1.0, -1.0, 1.0]) @ T_true)  # 180 deg about y
+  out = tmp_path / "classical"
+  assert register.main(_args(out, mode="classical", init_pose=tmp_path / "behind.txt")) == 2
+  assert "does not project into the image under the initial guess" in capsys.readouterr().err
+  assert not os.path.exists(out)
+
+
+def test_classical_scan_without_depth_edges_exits_2_before_writing(tmp_path, capsys):
+  """A flat wall 10 m ahead fills the image but has no depth discontinuity."""
+  from drs_vpt_jax.data.kitti import read_calibration
+  _, T_true = read_calibration(FRAME["calib"], 2)
+  x, y = np.meshgrid(np.linspace(-12, 12, 200), np.linspace(-4, 4, 80))
+  wall_cam = np.stack([x.ravel(), y.ravel(), np.full(x.size, 10.0)], 1)
+  wall = (wall_cam - T_true[:3, 3]) @ T_true[:3, :3]  # into the scan frame
+  out = tmp_path / "classical"
+  argv = _args(out, mode="classical", scan=_write_scan(tmp_path / "wall.npy", wall))
+  assert register.main(argv) == 2
+  assert "depth-edge points in view" in capsys.readouterr().err
+  assert not os.path.exists(out)
+
+
+@pytest.mark.parametrize("value, message", [
+    ("-721.5,700,600,180", "focal lengths"),  # parsed as a value, then refused by its meaning
+    ("nan,700,600,inf", "not finite: view 0 fx=nan, view 0 cy=inf"),
+])
+def test_intrinsics_values_reach_their_check(tmp_path, tiny_checkpoint, capsys, value, message):
+  argv = ["--scan", FRAME["scan"], "--image", FRAME["image"], "--intrinsics", value,
+          "--checkpoint", tiny_checkpoint, "--out", str(tmp_path / "out")]
+  assert register.main(argv) == 2
+  assert message in capsys.readouterr().err
+  assert not os.path.exists(tmp_path / "out" / "pose.json")
