@@ -45,6 +45,9 @@ def _base() -> ml_collections.ConfigDict:
   c.mesh = dict(data=-1, fsdp=1, rules=())
   c.train = dict(steps=200_000, log_every=50, checkpoint_every=2000, keep=3, keep_best=1,
                  nan_limit=20, peak_flops_per_device=config_dict.placeholder(float),
+                 # FLOP/s and MFU in the logs: counting costs one more trace of the model
+                 # before the first step (about 10 s for the tiny preset on a CPU).
+                 count_flops=True,
                  gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0))
   return c
 

@@ -205,12 +205,13 @@ def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: 
 
 
 def evaluate(eval_fn, params, evals) -> dict[str, float]:
-  """Median errors per held-out source and pose (raw head, each level); evals: (name, batches)."""
+  """Median errors per held-out source and pose (raw head, each level); evals: (name, batches);
+  eval_fn: (params, batch) -> (registration_errors, registration_poses)."""
   results = {}
   for name, batches in evals:
     collected: dict[str, list] = {}
     for batch in batches:
-      for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch)).items():
+      for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch))[0].items():
         collected.setdefault(k, []).append(np.asarray(v))
     for k, v in collected.items():  # NaN: an element with no voxel in view (reproj_px)
       results[f"eval/{name}/{k}_median"] = float(np.nanmedian(np.concatenate(v)))
@@ -258,10 +259,13 @@ def step_flops(model_config, state, batch, loss_config) -> float:
 
 
 def throughput(steps_per_s: float, cfg, flops: float) -> dict[str, float]:
-  """steps/s, examples/s, FLOP/s (and the MFU if the config gives the chip's peak)."""
-  rates = {"steps_per_s": steps_per_s, "flops_per_s": steps_per_s * flops,
+  """steps/s, examples/s and, with FLOPs counted, FLOP/s (and the MFU if the config gives the
+  chip's peak)."""
+  rates = {"steps_per_s": steps_per_s,
            "examples_per_s": steps_per_s * cfg.data.pipeline.batch_size * jax.process_count()}
-  if cfg.train.peak_flops_per_device:
+  if flops:
+    rates["flops_per_s"] = steps_per_s * flops
+  if flops and cfg.train.peak_flops_per_device:
     rates["mfu"] = rates["flops_per_s"] / (cfg.train.peak_flops_per_device * jax.device_count())
   return rates
 
@@ -355,14 +359,19 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   state = jax.device_put(state, shardings)
   apply = lambda p, b: model.apply({"params": p}, normalize(b["images"]), b["intrinsics"],
                                    b["scan"])
-  eval_fn = jax.jit(lambda p, b: registration_errors(apply(p, b), b))
+
+  def evaluation(params, batch):  # one program for the evaluations and the pictures
+    out = apply(params, batch)
+    return registration_errors(out, batch), registration_poses(out, batch)
+
+  eval_fn = jax.jit(evaluation)
   writer = MetricWriter(workdir)
   untrained_path = os.path.join(workdir, "eval_untrained.json")
   if evals and not os.path.isfile(untrained_path) and jax.process_index() == 0:
     print(f"evaluating the untrained model on {sum(len(b) for _, b in evals)} held-out batches "
           "(the first one compiles the evaluation program)", flush=True)
     untrained = evaluate(eval_fn, state["params"], evals)
-    print(f"held-out registration, untrained:\n{report(untrained)}", flush=True)
+    print(f"held-out registration, untrained:\n{report(as_untrained(untrained))}", flush=True)
     writer.write(0, untrained)
     with open(untrained_path, "w") as f:  # the baseline a trained model must beat
       json.dump(untrained, f, indent=1)
@@ -373,7 +382,8 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
     batch = parallel.global_batch(next(data_iter), mesh)
     if flops is None:
       step_fn = compile_step(step_fn, state, batch, cfg)
-      flops = step_flops(model_config, state, batch, loss_config)
+      flops = step_flops(model_config, state, batch, loss_config) if (
+          cfg.train.count_flops) else 0.0
       progress.restart()
     state, metrics = step_fn(state, batch)
     bad_in_a_row = 0 if bool(metrics["update_ok"]) else bad_in_a_row + 1
@@ -400,11 +410,16 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   ckpt.close()
   writer.close()
   if jax.process_index() == 0:
-    poses_fn = jax.jit(lambda p, b: registration_poses(apply(p, b), b))
+    poses_fn = lambda p, b: eval_fn(p, b)[1]
     for path in write_pictures(workdir, poses_fn, state["params"], evals[0][1] if evals else []):
       print(f"wrote {path}", flush=True)
   untrained = json.load(open(untrained_path)) if os.path.isfile(untrained_path) else {}
-  return {k.replace("eval/", "eval/untrained:", 1): v for k, v in untrained.items()} | last_eval
+  return as_untrained(untrained) | last_eval
+
+
+def as_untrained(results: dict[str, float]) -> dict[str, float]:
+  """`evaluate`'s results keyed as the untrained model's (eval/untrained:<source>/...)."""
+  return {k.replace("eval/", "eval/untrained:", 1): v for k, v in results.items()}
 
 
 def report(results: dict[str, float]) -> str:
@@ -441,7 +456,7 @@ def main(argv):
 DEFAULT_CACHE = os.path.expanduser("~/.cache/drs_vpt_jax/xla")
 FLAGS_HELP = """\
   --config FILE[:VARIANT]  the config file (default configs/mix.py:synthetic)
-  --workdir DIR        checkpoints, metrics.jsonl, TensorBoard files, curves.png (default out/train)"""
+  --workdir DIR            checkpoints, metrics.jsonl, TensorBoard files, curves.png (default out/train)"""
 
 if __name__ == "__main__":  # flags are defined here so that importing train defines none
   config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic", "Training config.")

@@ -15,6 +15,12 @@ jax.config.update("jax_compilation_cache_dir",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+# The hang guard of every test that waits on a subprocess: an hour. The longest such wait
+# (the killed-run test's first training run) takes about 1 minute on a quiet 2-core machine
+# and about 3 at load 5; only a hang comes near an hour, and then the guard names what hung.
+HANG_GUARD_S = 3600
+
+
 def _tiny_checkpoint(workdir: str) -> str:
   """A training workdir as train.py writes it (state, data iterator, config) holding the
   untrained tiny model of configs/mix.py:synthetic at 56 x 70."""

@@ -119,9 +119,11 @@ def test_rendered_scene_refinement_recovers_rotation():
     result = classical.register_classical(image, K, points, T_init)
     assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
     (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan, T_true)
-    # Measured 1.80 -> 0.42 and 1.86 -> 0.36 deg (0.13 deg with no translation error: the
-    # scan's 0.15 x 0.4 deg ray spacing); translation 8.6 -> 6.6 and 5.6 -> 4.8 cm.
-    assert r1 < 0.3 * r0, (r0, r1)
+    # Measured 1.80 -> 0.42 and 1.86 -> 0.36 deg on an Intel VM, 1.80 -> 0.59 and 1.86 -> 0.48
+    # on an AMD EPYC one (float32 rounding differs by CPU and the best start flips; 0.13 deg
+    # with no translation error: the scan's 0.15 x 0.4 deg ray spacing); translation 8.6 ->
+    # 6.6 (6.8) and 5.6 -> 4.8 (4.4) cm.
+    assert r1 < 0.4 * r0, (r0, r1)
     assert t1 < t0 + 0.02, (t0, t1)
 
 

@@ -94,7 +94,10 @@ def test_corrupt_points_are_excluded_exactly():
   ref = align.normal_equations(align.linearize(T, P[keep], fp[keep], wp[keep], fi, wi, K), kernel)
   for got, want in zip(ne, ref):
     assert np.isfinite(np.asarray(got)).all()
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+    # Float32 sums over 50 and 45 rows: different reduction trees, so entries that cancel
+    # (H's off-diagonals) differ by a few ulp of the largest entry, not of their own size.
+    want = np.asarray(want)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-6 * np.abs(want).max())
 
 
 def test_blocked_accumulation_equals_one_pass():

@@ -6,6 +6,7 @@ import os
 import numpy as np
 from PIL import Image
 
+from conftest import HANG_GUARD_S
 from drs_vpt_jax.align import demo
 
 
@@ -21,7 +22,7 @@ def test_demo_refines_and_writes_overlay(tmp_path):
 
 
 def test_demo_cli_reads_the_config_file(tmp_path):
-  """`make train` today: the module entry point with configs/align.py and an override."""
+  """`make demo-features`: the module entry point with configs/align.py and overrides."""
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,7 +30,7 @@ def test_demo_cli_reads_the_config_file(tmp_path):
       [sys.executable, "-m", "drs_vpt_jax.align.demo", "--config=configs/align.py",
        f"--out={tmp_path}", "--config.demo.points=500", "--config.demo.height=84",
        "--config.demo.width=112", "--config.demo.dim=8", "--config.align.num_iters=4"],
-      cwd=root, capture_output=True, text=True, timeout=300,
+      cwd=root, capture_output=True, text=True, timeout=HANG_GUARD_S,
       env={**os.environ, "JAX_PLATFORMS": "cpu"})
   assert out.returncode == 0, out.stderr[-2000:]
   with open(os.path.join(tmp_path, "result.json")) as f:

@@ -283,6 +283,23 @@ def test_prepare_sample_ground_truth_maps_back_onto_the_camera_frame():
   assert not np.allclose(protocols.prepare_sample(KITTI, s, 12).T_cam0_scan, out.T_cam0_scan)
 
 
+def test_prepare_sample_in_the_sensor_frame_perturbs_the_extrinsic():
+  """scan_frame="sensor": the scan keeps its LiDAR axes and the truth is P^-1 T (the rig's
+  extrinsic perturbed), with the same P as the camera-frame protocol."""
+  import dataclasses
+  s = _scan_sample()
+  sensor = dataclasses.replace(KITTI, scan_frame="sensor")
+  out = protocols.prepare_sample(sensor, s, 11)
+  P = protocols.perturbation(KITTI, 11)
+  np.testing.assert_allclose(out.T_cam0_scan, np.linalg.inv(P) @ s.T_cam0_scan, atol=1e-5)
+  cam_original = s.points.astype(np.float64) @ s.T_cam0_scan[:3, :3].T + s.T_cam0_scan[:3, 3]
+  T = out.T_cam0_scan.astype(np.float64)
+  cam_prepared = out.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+  assert np.linalg.norm(cam_prepared[:, None] - cam_original[None], axis=-1).min(1).max() < 1e-4
+  with pytest.raises(ValueError, match="scan_frame"):
+    Protocol("p", scan_frame="world")
+
+
 def test_point_budget_repeats_or_keeps_all():
   s = _scan_sample(num_points=30)
   keep_all = protocols.subsample(Protocol("p", point_budget=100, voxel=None), s, 0)

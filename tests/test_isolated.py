@@ -14,18 +14,19 @@ def _reports_then_waits(report, path):
   report({"stage": 1})
   open(path, "w").close()
   import time
-  time.sleep(60)
+  time.sleep(3600)  # longer than the guard below: only the stop can end it in time
 
 
 def test_partial_reports_survive_a_child_that_dies(tmp_path):
-  row, stopped = isolated.run_isolated(_reports_then_dies, (9,), str(tmp_path), timeout_s=60)
+  row, stopped = isolated.run_isolated(_reports_then_dies, (9,), str(tmp_path),
+                                       timeout_s=600)  # a hang guard: it dies at once
   assert row == {"lowered": True} and stopped == "died with exit code 9"
 
 
 def test_child_is_stopped_when_asked(tmp_path):
   flag = tmp_path / "ready"
   row, stopped = isolated.run_isolated(_reports_then_waits, (str(flag),), str(tmp_path),
-                                       timeout_s=50, stop_when=flag.exists)
+                                       timeout_s=600, stop_when=flag.exists)
   assert row == {"stage": 1} and stopped.startswith("stopped once")
 
 

@@ -134,9 +134,13 @@ def test_failed_registration_exits_3_and_says_so(tmp_path, tiny_checkpoint, caps
 def test_classical_scan_behind_the_camera_exits_2_before_writing(tmp_path, capsys):
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(FRAME["calib"], 2)
+  sweep = np.fromfile(FRAME["scan"], np.float32).reshape(-1, 4)[:, :3]
+  ahead = sweep[sweep @ T_true[2, :3] + T_true[2, 3] > 1.0]  # the half the camera looks at
   np.savetxt(tmp_path / "behind.txt", np.diag([-1.0, 1.0, -1.0, 1.0]) @ T_true)  # 180 deg about y
   out = tmp_path / "classical"
-  assert register.main(_args(out, mode="classical", init_pose=tmp_path / "behind.txt")) == 2
+  argv = _args(out, mode="classical", scan=_write_scan(tmp_path / "ahead.npy", ahead),
+               init_pose=tmp_path / "behind.txt")
+  assert register.main(argv) == 2
   assert "does not project into the image under the initial guess" in capsys.readouterr().err
   assert not os.path.exists(out)
 

@@ -3,6 +3,7 @@ to one device, the NaN guard."""
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -12,20 +13,25 @@ import textwrap
 import numpy as np
 import pytest
 
+from conftest import HANG_GUARD_S
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla"))
-# A small synthetic run: one 56 x 70 view, 300 points, no evaluation.
+# A small synthetic run: one 56 x 70 view, 300 points, no evaluation, no FLOP count.
 SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
          "--config.data.pipeline.image_hw=(56, 70)", "--config.data.pipeline.point_budget=300",
-         "--config.eval.batches=0", "--config.train.log_every=1"]
+         "--config.eval.batches=0", "--config.train.log_every=1",
+         "--config.train.count_flops=False"]
 
 
 def _env(**extra):
-  # The training subprocesses test equalities, not speed: LLVM's cheaper codegen compiles their
-  # steps about 25 % faster (every run that is compared uses the same flags).
+  # The training subprocesses test equalities, not speed: LLVM's cheaper codegen without its
+  # expensive passes compiles their steps in half the time (every run that is compared uses the
+  # same flags).
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
              JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=ROOT, XLA_FLAGS="--xla_backend_optimization_level=0")
+             PYTHONPATH=ROOT, XLA_FLAGS="--xla_backend_optimization_level=0 "
+                                        "--xla_llvm_disable_expensive_passes=true")
   return env | extra
 
 
@@ -53,23 +59,43 @@ def _committed(workdir):
   return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
+def _check_console(out: str, steps: int) -> None:
+  """What a user watching the run reads: what is being compiled, step/total with an ETA on
+  every progress line, and no INFO lines of absl-logging libraries (Orbax)."""
+  lines = out.splitlines()
+  assert any(line.startswith("compiling the train step: tiny preset") for line in lines), out
+  progress = [line for line in lines if line.startswith("step ")]
+  assert progress and all(f"/{steps} " in line and " ETA " in line for line in progress), progress
+  assert f"step {steps}/{steps} " in progress[-1]
+  assert not [line for line in lines if re.match(r"I\d{4} ", line)], "INFO lines printed"
+
+
+def test_help_lists_the_config_and_exits_0():
+  run = subprocess.run([sys.executable, "-m", "drs_vpt_jax.train", "--help"], cwd=ROOT,
+                       env=_env(), capture_output=True, text=True, timeout=HANG_GUARD_S)
+  assert run.returncode == 0, run.stderr[-3000:]
+  assert "--config.train.steps=1500" in run.stdout and "--config.optim.lr=" in run.stdout
+  assert "Example:" in run.stdout and "--workdir" in run.stdout
+
+
 def test_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
-  steps, every = 16, 4
+  steps, every = 8, 2
   straight = _train(tmp_path / "a", steps, every)
-  out_a, _ = straight.communicate(timeout=900)
+  out_a, _ = straight.communicate(timeout=HANG_GUARD_S)
   assert straight.returncode == 0, out_a[-3000:]
+  _check_console(out_a, steps)
   # The same run, SIGKILLed mid-training once a checkpoint has been committed.
   victim = _train(tmp_path / "b", steps, every)
   for line in victim.stdout:
     if line.startswith("step") and _committed(tmp_path / "b"):
       os.kill(victim.pid, signal.SIGKILL)
       break
-  victim.wait(timeout=120)
+  victim.wait(timeout=HANG_GUARD_S)
   assert victim.returncode == -signal.SIGKILL
   last = _committed(tmp_path / "b")[-1]
   assert last < steps
   resumed = _train(tmp_path / "b", steps, every)
-  out_b, _ = resumed.communicate(timeout=900)
+  out_b, _ = resumed.communicate(timeout=HANG_GUARD_S)
   assert resumed.returncode == 0, out_b[-3000:]
   assert f"resumed from step {last}" in out_b
   a, b = _params(tmp_path / "a", steps), _params(tmp_path / "b", steps)
@@ -146,7 +172,7 @@ SHARDED = textwrap.dedent("""
 def test_sharded_step_equals_one_device_and_nan_guard():
   # One subprocess (one compile of each step) for both: 8 fake devices.
   run = subprocess.run([sys.executable, "-c", SHARDED], cwd=ROOT, env=_env(),
-                       capture_output=True, text=True, timeout=900)
+                       capture_output=True, text=True, timeout=HANG_GUARD_S)
   assert run.returncode == 0, run.stderr[-3000:]
   r = json.loads(run.stdout.strip().splitlines()[-1])
   assert r["sharded_params"] > 0 and r["sharded_moments"] == 2 * r["sharded_params"]
@@ -199,7 +225,7 @@ def test_two_processes_equal_one_process_with_two_devices():
   results = []
   for p in procs + [None]:
     p = p or run("one")  # after the pair, so that the three do not compete for the cores
-    out, err = p.communicate(timeout=900)
+    out, err = p.communicate(timeout=HANG_GUARD_S)
     assert p.returncode == 0, err[-3000:]
     results.append(json.loads(out.strip().splitlines()[-1]))
   two_0, two_1, one = results

@@ -51,6 +51,10 @@ class Protocol:
   perturbation: str = "wide_baseline"  # "wide_baseline" | "none"
   max_translation: float = 10.0  # m, on camera x and z
   max_yaw_deg: float = 180.0  # yaw U(-max, max] about camera y
+  # The frame the perturbed scan is handed over in (data/transforms.perturbation_motion):
+  # "camera" (the benchmarks': camera 0's, perturbed) or "sensor" (its own sensor's, the rig's
+  # extrinsic perturbed; what configs/mix.py:synthetic trains on).
+  scan_frame: str = "camera"
   point_budget: int = 40_960
   voxel: float | None = 0.1  # m; None keeps every point
   repeat_points: bool = False  # fill the budget by repeating points (CorrI2P) instead of masking
@@ -68,6 +72,8 @@ class Protocol:
       raise ValueError(f"Protocol {self.name!r}: {field} {why}, got {getattr(self, field)!r}")
     if self.perturbation not in PERTURBATIONS:
       bad("perturbation", f"must be one of {PERTURBATIONS}")
+    if self.scan_frame not in transforms.SCAN_FRAMES:
+      bad("scan_frame", f"must be one of {transforms.SCAN_FRAMES}")
     if self.image not in IMAGES:
       bad("image", f"must be one of {IMAGES}")
     if self.translation not in ("trans_m", "center_m"):
@@ -139,10 +145,12 @@ def perturbation(protocol: Protocol, index: int) -> np.ndarray:
 
 def scan_motion(protocol: Protocol, T_cam0_scan: np.ndarray, index: int) -> np.ndarray:
   """A [4, 4], the map from the reader's scan frame to the prepared scan's frame: P T_cam0_scan
-  (identity for "none"). A[:3, 3] is the original scan origin (the sensor) in the prepared frame."""
+  in the camera frame, T^-1 P T in the sensor frame (identity for "none"). A[:3, 3] is the
+  original scan origin (the sensor) in the prepared frame."""
   if protocol.perturbation == "none":
     return np.eye(4)
-  return perturbation(protocol, index) @ np.asarray(T_cam0_scan, np.float64)
+  return transforms.perturbation_motion(perturbation(protocol, index), T_cam0_scan,
+                                        protocol.scan_frame)
 
 
 def budget_indices(num_points: int, budget: int, rng: np.random.Generator,

@@ -177,8 +177,16 @@ def example_inputs(config: DRSVPTConfig, batch: int = 1, views: int = 1,
 
 
 def init_params(config: DRSVPTConfig, rng: Array) -> dict:
-  """Fresh params (shapes do not depend on the input sizes)."""
-  return jax.jit(lambda r: DRSVPT(config).init(r, *example_inputs(config), align=False))(rng)
+  """Fresh params (shapes do not depend on the input sizes); abstract under `jax.eval_shape`.
+
+  The program is the initialisers' random number generation (the forward it traces is dead
+  code): compiled without LLVM's optimisations, which halves its compile time (tiny preset on
+  CPU: 25 -> 12 s) for values within 1 ulp of the optimised build's.
+  """
+  init = jax.jit(lambda r: DRSVPT(config).init(r, *example_inputs(config), align=False))
+  if isinstance(rng, jax.core.Tracer):
+    return init(rng)
+  return init.lower(rng).compile({"xla_backend_optimization_level": 0})(rng)
 
 
 def param_shapes(config: DRSVPTConfig) -> dict[tuple[str, ...], tuple[int, ...]]:

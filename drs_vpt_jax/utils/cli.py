@@ -49,8 +49,8 @@ def config_help(doc: str, spec: str, flags_help: str, example: str) -> str:
   fields = "\n".join(f"  {line}" for line in config_fields(load_config(spec)))
   return (f"{doc.strip()}\n\nConfig {spec}: every field, with its value (override any with "
           f"--config.<field>=<value>):\n{fields}\n\nOther flags:\n{flags_help.rstrip()}\n"
-          "  --verbosity=0        show INFO logs (Orbax, absl); quiet by default\n"
-          "  --helpfull           every absl flag\n\n"
+          "  --verbosity=0            show INFO logs (Orbax, absl); quiet by default\n"
+          "  --helpfull               every absl flag\n\n"
           f"Example:\n  {example}\n")
 
 
