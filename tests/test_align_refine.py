@@ -107,7 +107,8 @@ def test_gradients_through_unrolled_coarse_to_fine_refinement():
       out = align.refine(T_init, f64(p.points), levels, f64(p.K), p.image_hw, config, 0.1)
       return out.T_levels
 
-    assert not np.asarray(jax.jit(refined)(levels)).std() == 0
+    refined = jax.jit(refined)  # one compile per transformation, not an op-by-op trace
+    assert not np.asarray(refined(levels)).std() == 0
     check_grads(refined, (levels,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6,
                 rtol=1e-5)
 

@@ -132,19 +132,18 @@ def test_refinement_starts_where_asked(params):
   np.testing.assert_array_equal(moved.T_init, kept.T_init)  # the head's pose is untouched
 
 
-def test_detach_start_stops_the_refinements_gradient_at_the_heads_pose(params):
-  """With detach_start, the refinement's start carries no gradient to the scan pose head, also
-  where use_start keeps the head's pose (the train step's mix of starts); without it, it does."""
-  import dataclasses
-  images, K, _ = drs_vpt.example_inputs(TINY, batch=1, views=1, image_hw=(42, 56))
-  scan = _batch([900], seed=2)
-  T_start = jnp.eye(4).at[:3, 3].set(jnp.asarray([0.1, 0.0, 4.0]))[None]
-
-  def head_grad(detach):
-    model = drs_vpt.DRSVPT(dataclasses.replace(TINY, detach_start=detach))
-    refined = lambda p: jnp.sum(model.apply(p, images, K, scan, T_start=T_start,
-                                            use_start=jnp.asarray([False])).alignment.T_start)
-    g = jax.grad(refined)(params)["params"]["scan_pose_head"]
-    return max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g))
-
-  assert head_grad(True) == 0.0 and head_grad(False) > 0.0
+def test_detach_start_stops_the_refinements_gradient_at_the_heads_pose():
+  """With detach, the refinement's start carries no gradient to the head's pose, also where
+  use_start keeps the head's pose (the train step's mix of starts); without it, it does. The
+  model takes its start from this function (DRSVPT.__call__)."""
+  T_init = jnp.eye(4)[None].repeat(2, 0).at[:, :3, 3].set(1.0)
+  T_start = jnp.eye(4)[None].repeat(2, 0)
+  use = jnp.asarray([True, False])
+  for T_s, u in ((None, None), (T_start, use)):
+    grad = lambda detach: jax.grad(lambda T: jnp.sum(
+        drs_vpt.refinement_start(T, T_s, u, detach) ** 2))(T_init)
+    assert float(jnp.abs(grad(True)).max()) == 0.0
+    g = grad(False)
+    assert float(jnp.abs(g[1]).max()) > 0.0  # the element that keeps the head's pose
+    if u is not None:
+      assert float(jnp.abs(g[0]).max()) == 0.0  # the element started at T_start

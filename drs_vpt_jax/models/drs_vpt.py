@@ -209,6 +209,16 @@ def compose_point_maps(quat: Array, t_tilde: Array, rays: Array, depth: Array
   return local, world + t_tilde[:, :, None, None]
 
 
+def refinement_start(T_init: Array, T_start: Array | None, use_start: Array | None,
+                     detach: bool) -> Array:
+  """The refinement's start [B, 4, 4]: the head's T_init (without its gradient if `detach`),
+  or T_start [B, 4, 4] where use_start [B] (everywhere if None)."""
+  start = jax.lax.stop_gradient(T_init) if detach else T_init
+  if T_start is None:
+    return start
+  return T_start if use_start is None else jnp.where(use_start[:, None, None], T_start, start)
+
+
 class DRSVPT(nn.Module):
   config: DRSVPTConfig = DRSVPTConfig()
 
@@ -279,10 +289,7 @@ class DRSVPT(nn.Module):
       levels = [PyramidLevel(*x) for x in zip(point_features, point_weights, image_features,
                                               image_weights)]
       grid_hw = (image_hw[0] // PATCH, image_hw[1] // PATCH)
-      start = jax.lax.stop_gradient(T_init) if c.detach_start else T_init
-      if T_start is not None:
-        start = T_start if use_start is None else jnp.where(use_start[:, None, None], T_start,
-                                                              start)
+      start = refinement_start(T_init, T_start, use_start, c.detach_start)
       alignment = refine(start, scan["coord_0"], levels, intrinsics[:, 0], image_hw, c.align,
                          damping, level_pixel_maps(grid_hw, c.pyramid.levels, PATCH))
     return DRSVPTOutput(scale, views, scan_out, pyramids, T_init, alignment)
