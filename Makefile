@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 
 # pytest exits 5 when it collects no tests; that is not a failure of the suite.
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(PY) -m pytest -n 2 --dist worksteal --durations=10 tests; rc=$$?; \
+	JAX_PLATFORMS=cpu $(PY) -m pytest -n 2 --dist worksteal --durations=25 tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
 test-fast: $(STAMP)

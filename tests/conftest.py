@@ -56,18 +56,27 @@ def tiny_checkpoint(tmp_path_factory) -> str:
   return _tiny_checkpoint(str(tmp_path_factory.mktemp("tiny_checkpoint")))
 
 
-# Minutes each: the training subprocesses and the TPU ahead-of-time compile. `make test-fast`
-# leaves them out (-m "not slow").
-SLOW = ("tests/test_train.py", "tests/test_aot.py")
+# Minutes each: the training subprocesses and the TPU ahead-of-time compile; then the in-process
+# tests that compile the whole tiny model's gradient or train it (20-70 s each on 2 cores).
+# `make test-fast` leaves them out (-m "not slow"); they run first in `make test`, so that with
+# `--dist worksteal` one worker starts them while the other takes everything else.
+SLOW = ("tests/test_train.py", "tests/test_aot.py",
+        "tests/test_learning.py",
+        "tests/test_model.py::test_every_trainable_param_gets_a_gradient",
+        "tests/test_model.py::test_jit_same_bucket_does_not_recompile",
+        "tests/test_trunk.py::test_remat_policies_give_the_same_gradient",
+        "tests/test_ptv3.py::test_remat_and_1088_variants_run",
+        "tests/test_align_refine.py::test_gradients_through_unrolled_coarse_to_fine_refinement",
+        "tests/test_evaluate.py")
 
 
 def pytest_configure(config):
-  config.addinivalue_line("markers", "slow: a training subprocess or a TPU compile (minutes)")
+  config.addinivalue_line("markers", "slow: a training subprocess, a TPU compile or a whole-model "
+                                     "gradient (tens of seconds to minutes)")
 
 
 def pytest_collection_modifyitems(items):
-  """The slow tests first, so that with `--dist worksteal` one worker starts them while the
-  other takes everything else."""
+  """Mark the SLOW tests and run them first."""
   for item in items:
     if item.nodeid.startswith(SLOW):
       item.add_marker(pytest.mark.slow)

@@ -1,9 +1,10 @@
-"""Training: exact resume after SIGKILL, corrupt checkpoints, sharded and 2-process steps equal
-to one device, the NaN guard."""
+"""Training: exact resume after SIGKILL, the console, corrupt checkpoints, sharded and 2-process
+steps equal to one device, the NaN guard."""
 
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -49,9 +50,10 @@ def _params(workdir, step):
   return ocp.StandardCheckpointer().restore(path)["params"]
 
 
-def _losses(workdir):
+def _losses(workdir, after: int = 0):
+  """{step: loss} of the metrics.jsonl rows after the first `after` loss rows."""
   rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
-  return {r["step"]: r["loss"] for r in rows if "loss" in r}
+  return {r["step"]: r["loss"] for r in [r for r in rows if "loss" in r][after:]}
 
 
 def _committed(workdir):
@@ -66,7 +68,6 @@ def _check_console(out: str, steps: int) -> None:
   assert any(line.startswith("compiling the train step: tiny preset") for line in lines), out
   progress = [line for line in lines if line.startswith("step ")]
   assert progress and all(f"/{steps} " in line and " ETA " in line for line in progress), progress
-  assert f"step {steps}/{steps} " in progress[-1]
   assert not [line for line in lines if re.match(r"I\d{4} ", line)], "INFO lines printed"
 
 
@@ -78,32 +79,39 @@ def test_help_lists_the_config_and_exits_0():
   assert "Example:" in run.stdout and "--workdir" in run.stdout
 
 
-def test_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
-  steps, every = 8, 2
-  straight = _train(tmp_path / "a", steps, every)
-  out_a, _ = straight.communicate(timeout=HANG_GUARD_S)
-  assert straight.returncode == 0, out_a[-3000:]
-  _check_console(out_a, steps)
-  # The same run, SIGKILLed mid-training once a checkpoint has been committed.
-  victim = _train(tmp_path / "b", steps, every)
+def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
+  """A run SIGKILLed mid-training resumes from its latest committed checkpoint and retraces the
+  uninterrupted run bit for bit. The reference is the victim's own trajectory before the kill:
+  its later checkpoints are set aside, so that the resumed run starts from the first one and
+  recomputes them. Two training processes; the victim's console is checked as a user reads it."""
+  steps, every, kill_at = 10, 2, 6
+  victim = _train(tmp_path, steps, every, ["--config.train.keep=10"])
+  printed = []
   for line in victim.stdout:
-    if line.startswith("step") and _committed(tmp_path / "b"):
+    printed.append(line)
+    if line.startswith("step") and kill_at in _committed(tmp_path):
       os.kill(victim.pid, signal.SIGKILL)
       break
   victim.wait(timeout=HANG_GUARD_S)
-  assert victim.returncode == -signal.SIGKILL
-  last = _committed(tmp_path / "b")[-1]
-  assert last < steps
-  resumed = _train(tmp_path / "b", steps, every)
-  out_b, _ = resumed.communicate(timeout=HANG_GUARD_S)
-  assert resumed.returncode == 0, out_b[-3000:]
-  assert f"resumed from step {last}" in out_b
-  a, b = _params(tmp_path / "a", steps), _params(tmp_path / "b", steps)
+  assert victim.returncode == -signal.SIGKILL, "".join(printed)[-3000:]
+  _check_console("".join(printed), steps)
+  first, *later = _committed(tmp_path)
+  assert later and later[-1] < steps
+  reference = {step: _params(tmp_path, step) for step in later}
+  victim_losses = _losses(tmp_path)
+  for step in later:
+    shutil.move(tmp_path / "checkpoints" / str(step), tmp_path / f"reference_{step}")
+  resumed = _train(tmp_path, steps, every, ["--config.train.keep=10"])
+  out, _ = resumed.communicate(timeout=HANG_GUARD_S)
+  assert resumed.returncode == 0, out[-3000:]
+  assert f"resumed from step {first}" in out and steps in _committed(tmp_path)
   import jax
-  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # bit-identical on CPU
-  la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
-  assert all(la[s] == lb[s] for s in range(last + 1, steps + 1))  # the same batches
+  for step, want in reference.items():
+    for x, y in zip(jax.tree.leaves(_params(tmp_path, step)), jax.tree.leaves(want)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # bit-identical on CPU
+  resumed_losses = _losses(tmp_path, after=len(victim_losses))
+  retraced = range(first + 1, max(victim_losses) + 1)
+  assert all(resumed_losses[s] == victim_losses[s] for s in retraced)  # the same batches
 
 
 def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
