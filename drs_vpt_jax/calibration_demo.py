@@ -55,16 +55,10 @@ def run(out_dir: str, seed: int = 1, rot_deg: tuple[float, float] = (1.0, 2.0),
 def overlays(image: np.ndarray, K: np.ndarray, points: np.ndarray, poses: dict, report: dict
              ) -> np.ndarray:
   """The scan by depth on the image at each pose, one depth range (the truth's), a colour bar."""
-  _, z, inside = viz.project_scan(points, poses["truth"], K, image.shape[:2])
-  depth_range = (float(np.percentile(z[inside], 2)), float(np.percentile(z[inside], 98)))
-  rows = []
-  for name, T in poses.items():
-    uv, z, inside = viz.project_scan(points, T, K, image.shape[:2])
-    drawn = viz.overlay_points(image, uv, z, inside, value_range=depth_range, depth=z)
-    title = (f"{name}: {report[name]['rot_deg']:.2f} deg, {report[name]['trans_m']:.3f} m "
-             "from the true extrinsic")
-    rows.append(viz.panel([drawn], [title]))
-  picture = viz.stack(rows)
+  tiles, depth_range = viz.scan_tiles(image, points, K, poses)
+  picture = viz.stack([viz.panel([tile], [f"{name}: {report[name]['rot_deg']:.2f} deg, "
+                                          f"{report[name]['trans_m']:.3f} m from the true extrinsic"])
+                       for tile, name in zip(tiles, poses)])
   return viz.panel([picture, viz.colour_bar(picture.shape[0] - 40, depth_range, "depth [m]")])
 
 

@@ -23,7 +23,7 @@ import os
 import sys
 from typing import Any
 
-from absl import app, flags, logging
+from absl import flags
 import numpy as np
 from ml_collections import config_flags
 import tqdm
@@ -31,6 +31,7 @@ import tqdm
 from drs_vpt_jax.data.sources import make_source
 from drs_vpt_jax.evaluation import metrics
 from drs_vpt_jax.evaluation.protocols import Protocol, prepare_sample, protocol_from_config
+from drs_vpt_jax.utils import cli
 
 
 def registrar_for(cfg, image_hw: tuple[int, int], checkpoint: str | None, params: str | None):
@@ -154,7 +155,7 @@ def write(results: dict, out_dir: str, layout: str, name: str) -> tuple[str, str
 
 def main(argv):
   del argv
-  logging.set_verbosity(logging.WARNING)  # Orbax logs every restore at INFO
+  cli.quiet_logs()
   cfg, f = flags.FLAGS.config, flags.FLAGS
   checkpoint = f.checkpoint or cfg.get("checkpoint")
   out = f.out or os.path.join(checkpoint or f.params or ".", "eval", cfg.name)
@@ -169,9 +170,17 @@ def main(argv):
   return 0
 
 
+FLAGS_HELP = """\
+  --config FILE[:VARIANT]  the benchmark config (configs/eval/*.py; required)
+  --checkpoint DIR         a training workdir to evaluate
+  --params DIR             converted weights instead of --checkpoint
+  --out DIR                output folder (default CHECKPOINT/eval/NAME)"""
+
 if __name__ == "__main__":
   config_flags.DEFINE_config_file("config", None, "Benchmark config (configs/eval/*.py).")
   flags.DEFINE_string("checkpoint", None, "Training workdir to evaluate.")
   flags.DEFINE_string("params", None, "Converted weights folder (instead of --checkpoint).")
   flags.DEFINE_string("out", None, "Output folder (default CHECKPOINT/eval/NAME).")
-  app.run(lambda argv: sys.exit(main(argv)))
+  cli.run(lambda argv: sys.exit(main(argv)), __doc__, "configs/eval/synthetic.py", FLAGS_HELP,
+          "python -m drs_vpt_jax.evaluate --config configs/eval/synthetic.py "
+          "--checkpoint out/train_synthetic --config.max_samples=16")

@@ -141,11 +141,12 @@ def project_scan(points: np.ndarray, T_cam_scan: np.ndarray, K: np.ndarray,
   return uv, z, inside
 
 
-def registration_row(image: np.ndarray, points: np.ndarray, K: np.ndarray,
-                     poses: dict[str, np.ndarray], scale: int = 2) -> np.ndarray:
-  """The scan on the image at each named pose (e.g. truth, head, each level), coloured by
-  depth on one range (the truth's), upscaled by `scale`, side by side with the names."""
-  big = np.asarray(Image.fromarray(np.asarray(image, np.uint8)).resize(
+def scan_tiles(image: np.ndarray, points: np.ndarray, K: np.ndarray,
+               poses: dict[str, np.ndarray], scale: int = 1
+               ) -> tuple[list[np.ndarray], tuple[float, float]]:
+  """The scan on the image at each pose, coloured by depth on one range (the first pose's 2-98
+  percentiles), the image upscaled by `scale`: (tiles, depth range)."""
+  big = image if scale == 1 else np.asarray(Image.fromarray(np.asarray(image, np.uint8)).resize(
       (image.shape[1] * scale, image.shape[0] * scale), Image.BILINEAR))
   K_big = np.asarray(K, np.float64).copy()
   K_big[:2] *= scale
@@ -158,7 +159,14 @@ def registration_row(image: np.ndarray, points: np.ndarray, K: np.ndarray,
   for T in poses.values():
     uv, z, inside = project_scan(points, T, K_big, big.shape[:2])
     tiles.append(overlay_points(big, uv, z, inside, value_range=value_range, depth=z))
-  return panel(tiles, list(poses))
+  return tiles, value_range
+
+
+def registration_row(image: np.ndarray, points: np.ndarray, K: np.ndarray,
+                     poses: dict[str, np.ndarray], scale: int = 2) -> np.ndarray:
+  """`scan_tiles` at each named pose (e.g. truth, head, each level), upscaled by `scale`, side
+  by side with the names."""
+  return panel(scan_tiles(image, points, K, poses, scale)[0], list(poses))
 
 
 def stack(images: list[np.ndarray], gap: int = 6) -> np.ndarray:

@@ -71,14 +71,6 @@ def _check_console(out: str, steps: int) -> None:
   assert not [line for line in lines if re.match(r"I\d{4} ", line)], "INFO lines printed"
 
 
-def test_help_lists_the_config_and_exits_0():
-  run = subprocess.run([sys.executable, "-m", "drs_vpt_jax.train", "--help"], cwd=ROOT,
-                       env=_env(), capture_output=True, text=True, timeout=HANG_GUARD_S)
-  assert run.returncode == 0, run.stderr[-3000:]
-  assert "--config.train.steps=1500" in run.stdout and "--config.optim.lr=" in run.stdout
-  assert "Example:" in run.stdout and "--workdir" in run.stdout
-
-
 def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   """A run SIGKILLed mid-training resumes from its latest committed checkpoint and retraces the
   uninterrupted run bit for bit. The reference is the victim's own trajectory before the kill:

@@ -16,7 +16,7 @@ import json
 import os
 import time
 
-from absl import app, flags
+from absl import flags
 import jax
 from ml_collections import config_flags
 import numpy as np
@@ -27,6 +27,7 @@ from drs_vpt_jax.align import synthetic
 from drs_vpt_jax.align.configs import configs_from_dict
 from drs_vpt_jax.align.gauss_newton import AlignConfig
 from drs_vpt_jax.align.refine import refine
+from drs_vpt_jax.utils import cli
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/align.py",
                                           "Alignment config file (run from the repository root).")
@@ -105,4 +106,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main, __doc__, "configs/align.py",
+          "  --out DIR                output directory (default out/align_demo)",
+          "python -m drs_vpt_jax.align.demo --config=configs/align.py --out=out/align_demo "
+          "--config.demo.rot_deg=5 --config.align.num_iters=10")

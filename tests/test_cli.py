@@ -1,0 +1,30 @@
+"""The config-file entry points' --help: every field of the config with its value, exit 0."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import HANG_GUARD_S
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.parametrize("module, field", [
+    ("drs_vpt_jax.train", "--config.train.steps=1500"),
+    ("drs_vpt_jax.evaluate", "--config.protocol.scan_frame=\"sensor\""),
+    ("drs_vpt_jax.align.demo", "--config.align.num_iters=5"),
+])
+def test_help_lists_the_config_and_exits_0(module, field):
+  run = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=HANG_GUARD_S, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  assert run.returncode == 0, run.stderr[-3000:]
+  assert field in run.stdout and "Example:" in run.stdout and "--verbosity=0" in run.stdout
+
+
+def test_help_with_a_missing_config_file_exits_2():
+  run = subprocess.run([sys.executable, "-m", "drs_vpt_jax.train", "--config=nowhere.py", "-h"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=HANG_GUARD_S,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  assert run.returncode == 2 and "no config file nowhere.py" in run.stderr
