@@ -51,12 +51,12 @@ def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def classical_refine(batch: dict, T_start: np.ndarray, e: int) -> np.ndarray:
   """The classical mode from T_start [4, 4] for element e, its scan moved to the unperturbed
   sensor frame first (ranges are measured from the scan origin)."""
-  from drs_vpt_jax.align.classical import register_classical  # noqa: PLC0415
+  from drs_vpt_jax.align.calibrate import Frame, calibrate  # noqa: PLC0415
   M = np.linalg.inv(batch["T_cam0_scan_prior"][e]) @ batch["T_cam0_scan"][e]  # scan -> sensor
   points = batch["points"][e][batch["point_mask"][e]] @ M[:3, :3].T + M[:3, 3]
-  result = register_classical(batch["images"][e, 0], batch["intrinsics"][e, 0], points,
-                              T_start @ np.linalg.inv(M))
-  return result.T_cam_scan @ M
+  result = calibrate([Frame(batch["images"][e, 0], batch["intrinsics"][e, 0], points,
+                             T_start @ np.linalg.inv(M))])
+  return result.T_cam_scan[0] @ M
 
 
 def load(checkpoint: str):

@@ -1,17 +1,24 @@
-r"""Classical-mode calibration refinement on shared real KITTI frames; prints JSON.
+r"""Classical-mode calibration on real KITTI frames and rendered streets, single- and multi-frame;
+prints JSON.
 
-  python benchmarks/classical_kitti.py [--folder kitti_object] [--trials 10] [--seed 0]
+  python benchmarks/classical_kitti.py [--folder kitti_object | --root DIR | --synthetic N]
+      [--mode both] [--trials 10] [--seed 0]
 
-Per frame, `--trials` perturbations of the true T_cam_scan (P2 camera, calib file): rotation
+Frames: the KITTI object folder `--folder` of ../shared/realdata (or any `--root` in that
+layout; P2 camera, calib file), or `--synthetic N` streets rendered as `make demo` renders
+them (data/synthetic.py: 64-beam LiDAR on the KITTI-like mount, exact ground truth, each
+scene's mount jittered). A trial is a random left perturbation of the true T_cam_scan: rotation
 U(1, 2) deg about a random axis, translation U(10, 20) cm along a random direction (camera
-frame, left-multiplied), each refined by `align.classical.register_classical` with the default
-config. Per trial: initial and final rotation (geodesic, deg) and translation (m) error and
-the median image displacement (px) of the scan points seen at the truth, for the raw result
-and for the pose the self-check (align/classical_check.py) accepts. Summary: fraction of
-trials whose rotation / translation / both errors fell, medians, failures, and wall seconds
-per refinement (host features + device solve; the first call, which compiles, apart); the
-self-check's share rejected and the share of accepted results worse than their start by more
-than 0.1 deg or 1 cm (issue 19's measure).
+frame).
+  single: each frame alone, `--trials` perturbations per frame;
+  multi: all frames together (align/calibrate.py: one correction shared by the frames, each
+    frame's start its truth moved by the same perturbation), `--trials` perturbations.
+Per trial: start, raw result and accepted (align/classical_check.py: the start where rejected)
+rotation (geodesic, deg) and translation (m) errors, the mean over the frames in multi mode.
+Summary, overall and per frame (single): share of trials whose rotation / translation fell,
+medians, the worst result, failures, the share rejected and the share of accepted results
+worse than their start by more than 0.1 deg or 1 cm (issue 19's measure), seconds per solve
+(the first call, which compiles, apart).
 """
 
 from __future__ import annotations
@@ -35,47 +42,64 @@ def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
   return float(e["rot_deg"][0]), float(e["trans_m"][0])
 
 
-def displacement_px(T: np.ndarray, T_true: np.ndarray, K: np.ndarray, points: np.ndarray) -> float:
-  """Median pixel distance between projections under T and under T_true (points [N, 3])."""
-  def project(T_):
-    cam = points @ T_[:3, :3].T + T_[:3, 3]
-    return (cam[:, :2] / cam[:, 2:]) * np.diag(K)[:2] + K[:2, 2]
-  return float(np.median(np.linalg.norm(project(T) - project(T_true), axis=1)))
-
-
-def run(folder: str, trials: int, seed: int) -> dict:
-  from drs_vpt_jax.align import classical, classical_check
+def kitti_frames(root: str) -> list[tuple]:
+  """[(name, image, K, points, T_true)] of a KITTI object folder."""
   from drs_vpt_jax.data import kitti
-  source = kitti.KittiObject(os.path.join(REALDATA, folder))
-  config = classical.ClassicalConfig()
-  rows, compile_s = [], None
-  for f in range(len(source)):
-    sample = source[f]
-    image, K, T_true = sample.images[0], sample.intrinsics[0].astype(np.float64), sample.T_cam0_scan
-    T_true = T_true.astype(np.float64)
-    seen = classical.in_view(sample.points, T_true, K, sample.image_hw)
-    seen_points = sample.points[seen].astype(np.float64)
-    rng = np.random.default_rng(seed + 1000 * f)
-    for t in range(trials):
-      T_init = classical.perturbation(rng) @ T_true
-      start = time.perf_counter()
-      result = classical.register_classical(image, K, sample.points, T_init, config)
-      seconds = time.perf_counter() - start
-      if compile_s is None:
-        compile_s, seconds = seconds, None
-      r0, t0 = pose_errors(T_init, T_true)
-      r1, t1 = pose_errors(result.T_cam_scan, T_true)
-      verdict = classical_check.check(result, T_init, K, sample.image_hw, config)
-      r2, t2 = pose_errors(verdict.T_cam_scan, T_true)
-      rows.append({"frame": sample.frames[0], "trial": t, "rot_deg": [r0, r1], "trans_m": [t0, t1],
-                   "verdict": verdict.status, "accepted_rot_deg": r2, "accepted_trans_m": t2,
-                   "disp_px": [displacement_px(T_init, T_true, K, seen_points),
-                               displacement_px(result.T_cam_scan, T_true, K, seen_points)],
-                   "failed": result.failed, "edge_points": len(result.points), "seconds": seconds})
-  return {"config": repr(config), "trials": rows, "summary": summarize(rows),
-          "per_frame": {fr: summarize([r for r in rows if r["frame"] == fr])
-                        for fr in sorted({r["frame"] for r in rows})},
-          "first_call_s_with_compile": compile_s}
+  source = kitti.KittiObject(root)
+  return [(s.frames[0], s.images[0], s.intrinsics[0].astype(np.float64), s.points,
+           s.T_cam0_scan.astype(np.float64)) for s in (source[i] for i in range(len(source)))]
+
+
+def synthetic_frames(n: int) -> list[tuple]:
+  """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds 1..n."""
+  from drs_vpt_jax.calibration_demo import SCENE
+  from drs_vpt_jax.data import synthetic
+  out = []
+  for seed in range(1, n + 1):
+    s = synthetic.render_sample(2 * seed + 1, SCENE)
+    out.append((f"street_{seed}", s.images[0], s.intrinsics[0].astype(np.float64), s.points,
+                s.T_cam0_scan.astype(np.float64)))
+  return out
+
+
+def _trial(frames: list[tuple], D: np.ndarray, timer: dict) -> dict:
+  """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
+  from drs_vpt_jax.align import calibrate, classical_check
+  inputs = [calibrate.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
+  start = time.perf_counter()
+  result = calibrate.calibrate(inputs)
+  seconds = time.perf_counter() - start
+  verdict = classical_check.check(result, inputs)
+  truth = [f[4] for f in frames]
+  mean = lambda poses: tuple(np.mean([pose_errors(T, T_true)[k] for T, T_true in
+                                      zip(poses, truth)]) for k in (0, 1))
+  (r0, t0), (r1, t1), (r2, t2) = (mean([f.T_init for f in inputs]), mean(result.T_cam_scan),
+                                  mean(verdict.T_cam_scan))
+  first = timer.setdefault(len(frames), seconds)
+  return {"frames": [f[0] for f in frames], "rot_deg": [r0, r1], "trans_m": [t0, t1],
+          "verdict": verdict.status, "reason": verdict.reason, "accepted_rot_deg": r2,
+          "accepted_trans_m": t2, "failed": bool(result.failed),
+          "edge_points": [len(e.points) for e in result.edges],
+          "seconds": None if first is seconds else seconds}
+
+
+def run(frames: list[tuple], modes: list[str], trials: int, seed: int) -> dict:
+  from drs_vpt_jax.align import classical
+  out, timer = {"config": repr(classical.ClassicalConfig())}, {}
+  if "single" in modes:
+    rows = []
+    for f, frame in enumerate(frames):
+      rng = np.random.default_rng(seed + 1000 * f)
+      rows += [_trial([frame], classical.perturbation(rng), timer) for _ in range(trials)]
+    out["single"] = {"summary": summarize(rows), "trials": rows,
+                     "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
+                                   for fr in frames}}
+  if "multi" in modes:
+    rng = np.random.default_rng(seed + 7)
+    rows = [_trial(frames, classical.perturbation(rng), timer) for _ in range(trials)]
+    out["multi"] = {"summary": summarize(rows), "trials": rows}
+  out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
+  return out
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -83,13 +107,16 @@ def summarize(rows: list[dict]) -> dict:
   rot_down, trans_down = a("rot_deg", 1) < a("rot_deg", 0), a("trans_m", 1) < a("trans_m", 0)
   seconds = [r["seconds"] for r in rows if r["seconds"] is not None]
   med = lambda key: [round(float(np.median(a(key, 0))), 4), round(float(np.median(a(key, 1))), 4)]
+  accepted = lambda key: np.array([r[key] for r in rows])
   return {"n": len(rows), "rot_improved": float(rot_down.mean()),
           "trans_improved": float(trans_down.mean()),
           "both_improved": float((rot_down & trans_down).mean()),
-          "disp_improved": float((a("disp_px", 1) < a("disp_px", 0)).mean()),
           "median_rot_deg_initial_final": med("rot_deg"),
           "median_trans_m_initial_final": med("trans_m"),
-          "median_disp_px_initial_final": med("disp_px"),
+          "worst_rot_deg_final": round(float(a("rot_deg", 1).max()), 4),
+          "accepted_rot_improved": float((accepted("accepted_rot_deg") < a("rot_deg", 0)).mean()),
+          "median_rot_deg_accepted": round(float(np.median(accepted("accepted_rot_deg"))), 4),
+          "worst_rot_deg_accepted": round(float(accepted("accepted_rot_deg").max()), 4),
           "failed": int(sum(r["failed"] for r in rows)),
           "rejected": float(np.mean([r["verdict"] == "rejected" for r in rows])),
           "accepted_worse": _accepted_worse(rows),
@@ -107,12 +134,19 @@ def _accepted_worse(rows: list[dict]) -> float:
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--folder", default="kitti_object", help="a folder of ../shared/realdata")
-  parser.add_argument("--trials", type=int, default=10, help="perturbations per frame")
+  parser.add_argument("--root", help="a KITTI object folder (instead of --folder)")
+  parser.add_argument("--synthetic", type=int, help="this many rendered streets instead")
+  parser.add_argument("--mode", choices=("single", "multi", "both"), default="both")
+  parser.add_argument("--trials", type=int, default=10, help="perturbations (per frame: single)")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
+  frames = (synthetic_frames(args.synthetic) if args.synthetic else
+            kitti_frames(args.root or os.path.join(REALDATA, args.folder)))
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
-         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
-  out.update(run(args.folder, args.trials, args.seed))
+         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+         "frames": [f[0] for f in frames]}
+  modes = ["single", "multi"] if args.mode == "both" else [args.mode]
+  out.update(run(frames, modes, args.trials, args.seed))
   print(json.dumps(out, indent=1))
 
 

@@ -4,7 +4,7 @@ r"""Demo: targetless camera-LiDAR calibration of a rendered street, before and a
 
 Renders one procedural street (data/synthetic.py: a textured, shaded image and a 64-beam LiDAR
 sweep in the Velodyne's own frame of a KITTI-like mount), moves the true extrinsic by a random
-1-2 deg / 10-20 cm, and refines it with the classical mode (align/classical.py: scan depth
+1-2 deg / 10-20 cm, and refines it with the classical mode (align/calibrate.py: scan depth
 edges onto image edges, no trained weights), as `register --mode classical` does on a real
 KITTI frame. Writes overlay.png (the sweep on the image coloured by depth, with its colour bar:
 at the true extrinsic, the perturbed start and the result) and result.json (errors), and prints
@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from drs_vpt_jax import viz
-from drs_vpt_jax.align import classical
+from drs_vpt_jax.align import calibrate, classical
 from drs_vpt_jax.data import synthetic
 from drs_vpt_jax.evaluation.metrics import pose_errors
 
@@ -40,13 +40,13 @@ def run(out_dir: str, seed: int = 1, rot_deg: tuple[float, float] = (1.0, 2.0),
   image, K, points, T_true = (sample.images[0], sample.intrinsics[0], sample.points,
                               sample.T_cam0_scan.astype(np.float64))
   T_start = classical.perturbation(np.random.default_rng(seed), rot_deg, trans_m) @ T_true
-  result = classical.register_classical(image, K, points, T_start)
-  poses = {"truth": T_true, "start": T_start, "classical": result.T_cam_scan}
+  result = calibrate.calibrate([calibrate.Frame(image, K, points, T_start)])
+  poses = {"truth": T_true, "start": T_start, "classical": result.T_cam_scan[0]}
   errors = pose_errors(np.stack(list(poses.values())), np.broadcast_to(T_true, (3, 4, 4)))
   report = {name: {"rot_deg": float(errors["rot_deg"][k]), "trans_m": float(errors["trans_m"][k])}
             for k, name in enumerate(poses)}
   report["failed"] = bool(result.failed)
-  report["edge_points"] = int(len(result.points))
+  report["edge_points"] = int(len(result.edges[0].points))
   report["png"] = viz.save_png(os.path.join(out_dir, "overlay.png"),
                                overlays(image, K, points, poses, report))
   with open(os.path.join(out_dir, "result.json"), "w") as f:

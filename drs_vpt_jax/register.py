@@ -6,11 +6,17 @@ r"""Register camera images to a scan from the command line; write the pose and p
       --intrinsics 585,585,320,240 --params weights/drs_vpt --preset full --out out/register
   python -m drs_vpt_jax.register --mode classical --scan 000000.bin --image 000000.png \
       --calib 000000.txt --out out/classical      # refine the calibration, no weights
+  python -m drs_vpt_jax.register --mode classical --source kitti_object \
+      --root ../shared/realdata/kitti_object_more --frames 0:3 --out out/rig  # one rig, 3 frames
 
 Scans: .bin (KITTI float32 x y z i), .npy ([N, >=3]), .ply, .pcd. --calib: a KITTI calib file
 (object or odometry layout) gives K of --camera and the reference T_cam_scan (errors are
 reported against it); --init-pose FILE (a 4x4 text matrix) is the classical mode's initial
-guess (default: the reference).
+guess (default: the reference). The classical mode calibrates one extrinsic over several
+frames of a rig (align/calibrate.py): repeat --scan/--image pairs (one --calib for all or one
+per frame), or name a dataset reader's items (--source/--root/--frames; the reference is the
+reader's calibration). pose.json then also holds "frames" (each frame's poses and errors), and
+overlay_frame_<k>.png shows each frame before and after.
 
 Writes DIR/pose.json (T_cam0_scan, the raw head's T_init, per-level poses; with a reference
 pose, its rotation and translation errors) and pictures: overlay.png (the scan on image 0
@@ -93,24 +99,26 @@ def read_pose(path: str) -> np.ndarray:
 
 
 def load_inputs(args):
-  """(images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference T_cam_scan or None,
-  initial guess T_cam_scan or None)."""
+  """The learned mode's (images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference
+  T_cam_scan or None)."""
   from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
-  scan, _ = read_scan(args.scan, "--scan", args.scan_columns)
+  if len(args.scan) != 1 or len(args.calib) > 1 or args.source:
+    raise ValueError("--mode learned registers one --scan (with one --calib) to its --image "
+                     "views; several frames or --source are for --mode classical")
+  scan, _ = read_scan(args.scan[0], "--scan", args.scan_columns)
   if len(scan) == 0:
-    raise ValueError(f"--scan: {args.scan} holds no points")
+    raise ValueError(f"--scan: {args.scan[0]} holds no points")
   images = [read_image(p, "--image") for p in args.image]
   if len({im.shape for im in images}) > 1:
     raise ValueError(f"--image: all views must share one size, got {[im.shape for im in images]}")
   T_ref = None
   if args.calib:
-    K, T_ref = read_calibration(args.calib, args.camera)
+    K, T_ref = read_calibration(args.calib[0], args.camera)
   elif args.intrinsics:
     K = parse_intrinsics(args.intrinsics)
   else:
     raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
-  T_guess = read_pose(args.init_pose) if args.init_pose else T_ref
-  return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref, T_guess
+  return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref
 
 
 def run_learned(args, images, intrinsics, scan) -> Result:
@@ -132,31 +140,95 @@ def run_learned(args, images, intrinsics, scan) -> Result:
                 r.failed, r.image_features, r.point_features, confidences)
 
 
-def run_classical(args, images, intrinsics, scan, T_init) -> Result:
-  from drs_vpt_jax.align import classical  # noqa: PLC0415
-  if T_init is None:
+def classical_frames(args) -> tuple[list, list]:
+  """The classical mode's frames (align.calibrate.Frame) and their reference poses (or None):
+  the items `--frames` of a dataset reader (--source/--root/--option; the reference is the
+  reader's calibration), or the --scan/--image pairs (one --calib or --intrinsics for all, or
+  one --calib per frame). The guess is --init-pose for every frame, else the reference."""
+  from drs_vpt_jax.align.calibrate import Frame  # noqa: PLC0415
+  from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
+  guess = read_pose(args.init_pose) if args.init_pose else None
+  if args.source:
+    samples = source_frames(args)
+    refs = [s.T_cam0_scan.astype(np.float64) for s in samples]
+    views = [(s.images[0], s.intrinsics[0], s.points) for s in samples]
+  else:
+    if len(args.scan) != len(args.image):
+      raise ValueError(f"--mode classical pairs each --scan with one --image: got "
+                       f"{len(args.scan)} scans and {len(args.image)} images")
+    if len(args.calib) not in (0, 1, len(args.scan)):
+      raise ValueError(f"--calib: give one for all frames or one per frame ({len(args.scan)}), "
+                       f"got {len(args.calib)}")
+    if args.calib:
+      calibs = [read_calibration(c, args.camera) for c in args.calib]
+      calibs *= len(args.scan) // len(calibs)
+    elif args.intrinsics:
+      calibs = [(parse_intrinsics(args.intrinsics), None)] * len(args.scan)
+    else:
+      raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
+    refs = [T for _, T in calibs]
+    views = [(read_image(i, "--image"), K, read_scan(s, "--scan", args.scan_columns)[0])
+             for (K, _), i, s in zip(calibs, args.image, args.scan)]
+  if guess is None and any(T is None for T in refs):
     raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
                      "--init-pose")
-  check_in_view(scan, T_init, intrinsics[0], images.shape[1:3], "the initial guess")
-  from drs_vpt_jax.align import classical_check  # noqa: PLC0415
+  frames = [Frame(image, np.asarray(K, np.float64), points, guess if guess is not None else T)
+            for (image, K, points), T in zip(views, refs)]
+  for k, f in enumerate(frames):
+    where = f"the initial guess (frame {k})" if len(frames) > 1 else "the initial guess"
+    check_in_view(f.points, f.T_init, f.K, f.image.shape[:2], where)
+  return frames, refs
+
+
+def source_frames(args) -> list:
+  """The samples `--frames` (e.g. 0,3,5 or 0:10; default all) of the --source reader."""
+  from drs_vpt_jax.data.inspect import parse_options  # noqa: PLC0415
+  from drs_vpt_jax.data.sources import make_source  # noqa: PLC0415
+  source = make_source({"kind": args.source, **({"root": args.root} if args.root else {}),
+                        **parse_options(args.option)})
+  n = len(source)
+  try:
+    if not args.frames:
+      indices = list(range(n))
+    elif ":" in args.frames:
+      indices = list(range(n))[slice(*(int(v) if v else None for v in args.frames.split(":")))]
+    else:
+      indices = [int(v) for v in args.frames.split(",")]
+  except ValueError:
+    raise ValueError(f"--frames: expected i,j,k or start:stop, got {args.frames!r}") from None
+  if not indices or not all(0 <= i < n for i in indices):
+    raise ValueError(f"--frames {args.frames!r}: the {args.source} source has {n} items")
+  return [source[i] for i in indices]
+
+
+def run_classical(frames: list) -> tuple[Result, list, object]:
+  """Calibrate the frames jointly and check the result: (frame 0's Result for the pictures,
+  the frames' results [F] for the overlays, the calibration)."""
+  from drs_vpt_jax.align import calibrate, classical, classical_check  # noqa: PLC0415
   config = classical.ClassicalConfig()
-  r = classical.register_classical(images[0], intrinsics[0], scan, T_init, config)
-  if len(r.points) < config.min_edge_points:
-    raise ValueError(f"--mode classical: {len(r.points)} scan depth-edge points in view under "
-                     f"the initial guess, fewer than the {config.min_edge_points} it needs (a "
-                     "scan with few depth discontinuities, or one that barely overlaps the image)")
-  h, w = images.shape[1:3]
-  maps = [f[:h * f.shape[0] // r.image_features[-1].shape[0],
-            :w * f.shape[1] // r.image_features[-1].shape[1]] for f in r.image_features]
-  # An edge point's target value on the chamfer map is 0 (on an edge).
-  targets = [np.zeros((len(r.points), 1), np.float32) for _ in maps]
-  confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
-      "edge map (full resolution)": classical.edge_strength(classical.grayscale(images[0]), 1.0)}
-  v = classical_check.check(r, T_init, intrinsics[0], (h, w), config)
+  c = calibrate.calibrate(frames, config)
+  if not c.used.any():
+    counts = ", ".join(str(len(e.points)) for e in c.edges)
+    raise ValueError(f"--mode classical: {counts} scan depth-edge points in view under the "
+                     f"initial guess, fewer than the {config.min_edge_points} it needs in at "
+                     "least one frame (a scan with few depth discontinuities, or one that barely "
+                     "overlaps the image)")
+  v = classical_check.check(c, frames, config)
   verdict = {"status": v.status, "reason": v.reason, "cost_start": v.cost_start,
-             "cost_result": v.cost_result, "sigma": v.sigma, "unconstrained": list(v.weak)}
-  return Result(images[0], intrinsics[0], r.points, T_init, v.T_cam_scan, r.T_stages,
-                v.status == "rejected", maps, targets, confidences, verdict)
+             "cost_result": v.cost_result, "sigma": v.sigma, "unconstrained": list(v.weak),
+             "subsets": v.subsets, "frames_used": c.used.tolist()}
+  results = []
+  for k, (f, e) in enumerate(zip(frames, c.edges)):
+    h, w = f.image.shape[:2]
+    maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1]]
+            for m in e.image_features]
+    # An edge point's target value on the chamfer map is 0 (on an edge).
+    targets = [np.zeros((len(e.points), 1), np.float32) for _ in maps]
+    confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
+        "edge map (full resolution)": classical.edge_strength(classical.grayscale(f.image), 1.0)}
+    results.append(Result(f.image, f.K, e.points, f.T_init, v.T_cam_scan[k], c.T_stages[:, k],
+                          v.status == "rejected", maps, targets, confidences, verdict))
+  return results[0], results, c
 
 
 def check_in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
@@ -221,23 +293,27 @@ def _upscaled(result: Result, min_width: int) -> Result:
   return result._replace(image=np.repeat(np.repeat(result.image, f, 0), f, 1), K=K)
 
 
-def write_pictures(out_dir: str, result: Result, T_ref: np.ndarray | None,
-                   min_width: int = 640) -> list[str]:
-  """overlay.png, similarity.png, features.png, confidence.png in out_dir."""
+def overlay_panel(result: Result, min_width: int = 640) -> np.ndarray:
+  """The scan by depth on the image before and after refinement (one depth range)."""
   result = _upscaled(result, min_width)
   hw = result.image.shape[:2]
-  overlays = []
-  depth_range = None
-  for name, T in (("before refinement", result.T_init), ("after refinement", result.T_final)):
+  overlays, depth_range = [], None
+  for T in (result.T_init, result.T_final):
     uv, z, valid = _project(T, result.K, result.voxels, hw)
     if depth_range is None:
       depth_range = (float(np.percentile(z[valid], 2)), float(np.percentile(z[valid], 98))
                      ) if valid.any() else (0.0, 1.0)
     overlays.append(viz.overlay_points(result.image, uv, z, valid, radius=2,
                                        value_range=depth_range, depth=z))
-  paths = [viz.save_png(os.path.join(out_dir, "overlay.png"),
-                        viz.panel(overlays, ["scan by depth, before refinement",
-                                             "after refinement"]))]
+  return viz.panel(overlays, ["scan by depth, before refinement", "after refinement"])
+
+
+def write_pictures(out_dir: str, result: Result, T_ref: np.ndarray | None,
+                   min_width: int = 640) -> list[str]:
+  """overlay.png, similarity.png, features.png, confidence.png in out_dir."""
+  paths = [viz.save_png(os.path.join(out_dir, "overlay.png"), overlay_panel(result, min_width))]
+  result = _upscaled(result, min_width)
+  hw = result.image.shape[:2]
 
   # The query: a scan point seen near the image centre under the reference (else final) pose.
   uv, z, valid = _project(result.T_final if T_ref is None else T_ref, result.K, result.voxels, hw)
@@ -277,15 +353,25 @@ def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 def parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python -m drs_vpt_jax.register",
                               description=__doc__.split("\n")[0])
-  p.add_argument("--scan", required=True, help=".bin, .npy, .ply or .pcd")
+  p.add_argument("--scan", action="append", default=[],
+                 help=".bin, .npy, .ply or .pcd; classical mode: repeat with --image, one pair "
+                      "per frame of the rig")
   p.add_argument("--scan-columns", type=int,
                  help="float32 columns of a .bin scan (default by name: 5 for nuScenes' "
                       "*.pcd.bin, else 4 as KITTI's)")
-  p.add_argument("--image", required=True, action="append", help="repeat for more views")
+  p.add_argument("--image", action="append", default=[],
+                 help="repeat for more views (learned) or frames (classical)")
   p.add_argument("--intrinsics", help="fx,fy,cx,cy of the images (pixels)")
-  p.add_argument("--calib", help="KITTI calib file (object or odometry layout)")
+  p.add_argument("--calib", action="append", default=[],
+                 help="KITTI calib file (object or odometry layout); classical mode: one for all "
+                      "frames or one per frame")
   p.add_argument("--camera", type=int, default=2, help="camera of --calib (P2, P3, ...)")
   p.add_argument("--init-pose", help="4x4 T_cam_scan text file: the classical mode's guess")
+  p.add_argument("--source", help="classical mode: the frames are items of this dataset "
+                                   "reader (data/sources.py kinds, e.g. kitti_object)")
+  p.add_argument("--root", help="the --source reader's dataset folder")
+  p.add_argument("--option", action="append", default=[], help="--source argument key=value")
+  p.add_argument("--frames", help="items of --source: i,j,k or start:stop (default all)")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")
@@ -297,13 +383,20 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(attach_values(sys.argv[1:] if argv is None else argv))
   try:
-    images, intrinsics, scan, T_ref, T_guess = load_inputs(args)
-    result = (run_classical(args, images, intrinsics, scan, T_guess) if args.mode == "classical"
-              else run_learned(args, images, intrinsics, scan))
-    if args.mode == "learned":
+    if args.mode == "classical":
+      frames, refs = classical_frames(args)
+      result, per_frame, calibration = run_classical(frames)
+      shown = int(np.argmax(calibration.used))  # the full pictures: the first frame used
+      result, T_ref = per_frame[shown], refs[shown]
+    else:
+      images, intrinsics, scan, T_ref = load_inputs(args)
+      result = run_learned(args, images, intrinsics, scan)
       check_in_view(result.voxels, result.T_final, result.K, result.image.shape[:2],
                     "the registered pose")
+      per_frame = []
     record = pose_record(result, T_ref)
+    if len(per_frame) > 1:
+      record["frames"] = [pose_record(r, ref) for r, ref in zip(per_frame, refs)]
   except (ValueError, BadSample, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -311,6 +404,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   with open(os.path.join(args.out, "pose.json"), "w") as f:
     json.dump(record, f, indent=1)
   paths = write_pictures(args.out, result, T_ref)
+  if len(per_frame) > 1:
+    paths += [viz.save_png(os.path.join(args.out, f"overlay_frame_{k}.png"), overlay_panel(r))
+              for k, r in enumerate(per_frame)]
   print(json.dumps({"pose": os.path.join(args.out, "pose.json"), "pictures": paths,
                     "failed": record["failed"], "errors": record.get("errors")}, indent=1))
   print(verdict(record), file=sys.stderr)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align import classical
+from drs_vpt_jax.align import calibrate, classical
 from drs_vpt_jax.data import kitti
 
 REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
@@ -18,6 +18,11 @@ def _errors(T, T_true):
   """(rotation error deg, translation error m)."""
   rot, trans = geo.pose_error(jnp.asarray(T, jnp.float32), jnp.asarray(T_true, jnp.float32))
   return float(np.degrees(rot)), float(trans)
+
+
+def _calibrate(image, K, points, T_init):
+  """The classical mode on one frame."""
+  return calibrate.calibrate([calibrate.Frame(image, K, points, T_init)])
 
 
 # ------------------------------------------------------------------------------ features
@@ -116,9 +121,9 @@ def test_rendered_scene_refinement_recovers_rotation():
   rng = np.random.default_rng(0)
   for _ in range(2):
     T_init = classical.perturbation(rng, (1.5, 2.0), (0.05, 0.1)) @ T_true
-    result = classical.register_classical(image, K, points, T_init)
+    result = _calibrate(image, K, points, T_init)
     assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
-    (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan, T_true)
+    (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan[0], T_true)
     # Measured 1.80 -> 0.42 and 1.86 -> 0.36 deg on an Intel VM, 1.80 -> 0.59 and 1.86 -> 0.48
     # on an AMD EPYC one (float32 rounding differs by CPU and the best start flips; 0.13 deg
     # with no translation error: the scan's 0.15 x 0.4 deg ray spacing); translation 8.6 ->
@@ -132,8 +137,7 @@ def test_rendered_scene_refinement_recovers_rotation():
 
 def test_bad_inputs_raise_value_errors_naming_the_input():
   image, K, points, T = _rendered_scene()
-  call = lambda **kw: classical.register_classical(**({"image": image, "K": K, "points": points,
-                                                       "T_init": T} | kw))
+  call = lambda **kw: _calibrate(**({"image": image, "K": K, "points": points, "T_init": T} | kw))
   for kw, name in [({"points": np.zeros((0, 3))}, "points"),
                    ({"points": np.r_[points[:5], [[np.nan, 0, 1]]]}, "points"),
                    ({"points": points[:, :2]}, "points"),
@@ -149,16 +153,16 @@ def test_scan_without_depth_edges_fails_cleanly():
   image, K, _, T = _rendered_scene()
   rays, _ = _ray_grid(np.arange(-30, 30, 0.2), np.arange(-10, 10, 0.4))
   wall = rays * (20.0 / rays[:, 2:3])  # one plane: no discontinuity anywhere
-  result = classical.register_classical(image, K, wall, T)
-  assert result.failed and np.array_equal(result.T_cam_scan, T)
+  result = _calibrate(image, K, wall, T)
+  assert result.failed and np.array_equal(result.T_cam_scan[0], T) and not result.used[0]
   # Oblique rays see the plane's range change by centimetres, far below min_jump = 0.5 m.
-  assert np.all(result.discontinuity < 0.1) and len(result.points) == 0
+  assert np.all(result.edges[0].discontinuity < 0.1) and len(result.edges[0].points) == 0
 
 
 def test_blank_image_fails_cleanly():
   image, K, points, T = _rendered_scene()
-  result = classical.register_classical(np.full_like(image, 90), K, points, T)
-  assert result.failed and np.array_equal(result.T_cam_scan, T)  # no edges: singular system
+  result = _calibrate(np.full_like(image, 90), K, points, T)
+  assert result.failed and np.array_equal(result.T_cam_scan[0], T)  # no edges: singular system
   assert np.all(np.isfinite(result.T_stages))
 
 
@@ -181,9 +185,9 @@ def kitti_trials():
     rng = np.random.default_rng(10 + f)
     for _ in range(TRIALS_PER_FRAME):
       T_init = classical.perturbation(rng) @ T_true
-      result = classical.register_classical(s.images[0], s.intrinsics[0], s.points, T_init)
+      result = _calibrate(s.images[0], s.intrinsics[0], s.points, T_init)
       assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
-      rows.append(_errors(T_init, T_true) + _errors(result.T_cam_scan, T_true))
+      rows.append(_errors(T_init, T_true) + _errors(result.T_cam_scan[0], T_true))
   return np.array(rows)  # [trials, (rot0, trans0, rot1, trans1)]
 
 

@@ -22,9 +22,11 @@ Residual per edge point: r = 0 - F_I(pi(K T P)) (one channel, so `normalize_feat
 normalising a single channel would make it constant). The objective has a narrow basin (about
 half a degree) and rotation and translation trade off along a valley, so the search is
   - multi-start: a grid of rotations about T_init (`start_steps` x `start_spacing_deg`), all
-    refined in one batched call of `align.refine`, the lowest final cost wins;
+    refined in one batched call, the lowest final cost wins;
   - staged: each stage is (level, free parameters); the others are held by a large damping.
-    Depth (t_z) is always held: one frame barely observes it.
+    Depth (t_z) is held in the default stages: one frame barely observes it.
+The solve, over one frame or many frames of a rig, is `align.calibrate`; whether its result
+can be trusted, `align.classical_check`.
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
 frame constrains translation weakly, so expect little translation gain: on the three shared
 KITTI frames (benchmarks/classical_kitti.py) the rotation error falls in over 90 % of 1-2 deg /
@@ -38,17 +40,11 @@ the camera, K at the image's resolution, poses perturbed on the left (camera fra
 from __future__ import annotations
 
 import dataclasses
-import functools
-from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage, spatial
 
-from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
-from drs_vpt_jax.align.refine import level_intrinsics, refine
+from drs_vpt_jax.align.gauss_newton import AlignConfig
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.data.transforms import in_view
 
@@ -103,22 +99,12 @@ class ClassicalConfig:
                        min_points=10, normalize_features=False)
 
 
-class ClassicalResult(NamedTuple):
-  T_cam_scan: np.ndarray  # [4, 4] refined; T_init where failed
-  T_stages: np.ndarray  # [S, 4, 4] after each stage (of the winning start)
-  failed: bool  # too few edge points, or no start refined without a solver failure
-  cost: float  # mean robust cost of the result at the last stage's level (inf if failed)
-  image_features: list[np.ndarray]  # per level [h, w, 1] chamfer map F_I (canvas size)
-  points: np.ndarray  # [M, 3] the edge points used (scan frame)
-  point_weights: np.ndarray  # [M]
-  discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
-
-
 # ------------------------------------------------------------------------------ validation
 
 
-def _check_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, T_init: np.ndarray
-                  ) -> None:
+def check_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, T_init: np.ndarray
+                 ) -> None:
+  """ValueError naming the input that makes no sense for the classical mode."""
   if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 16:
     raise ValueError(f"image must be an H x W x 3 RGB array (H, W >= 16), got shape {image.shape}")
   if image.dtype != np.uint8:
@@ -186,15 +172,19 @@ def _downsample(x: np.ndarray, factor: int) -> np.ndarray:
   return x.reshape(h // factor, factor, w // factor, factor).mean((1, 3))
 
 
-def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalConfig()
+def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalConfig(),
+                       canvas: tuple[int, int] | None = None
                        ) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
   """Per level: F_I [h, w, 1] and pixel weights [h, w] (0 off the image); the canvas (H', W').
 
-  The image is edge-padded to a canvas of `canvas_multiple`, so every level is an exact
-  integer downsampling (area) and K needs no change at full resolution.
+  The image is edge-padded to `canvas` (default: its size rounded up to `canvas_multiple`;
+  frames of one calibration share the largest), so every level is an exact integer
+  downsampling (area) and K needs no change at full resolution.
   """
   h, w = image.shape[:2]
-  ch, cw = canvas_hw((h, w), config.canvas_multiple)
+  ch, cw = canvas or canvas_hw((h, w), config.canvas_multiple)
+  if ch < h or cw < w:
+    raise ValueError(f"canvas {ch}x{cw} is smaller than the {h}x{w} image")
   gray = np.pad(grayscale(image), ((0, ch - h), (0, cw - w)), mode="edge")
   inside = np.zeros((ch, cw), np.float32)
   inside[:h, :w] = 1.0
@@ -280,7 +270,7 @@ def start_rotations(spacing_deg: float, steps: tuple[int, int, int]) -> np.ndarr
   return grid[np.argsort(np.linalg.norm(grid, axis=1), kind="stable")]
 
 
-def _rotation(omega: np.ndarray) -> np.ndarray:
+def rotation(omega: np.ndarray) -> np.ndarray:
   """4x4 pose of the rotation vector omega [3] (Rodrigues, float64)."""
   theta = np.linalg.norm(omega)
   T = np.eye(4)
@@ -295,88 +285,6 @@ def perturbation(rng: np.random.Generator, rot_deg: tuple[float, float] = (1.0, 
   """A random left perturbation [4, 4]: angle ~ U(rot_deg) about a random axis, offset ~
   U(trans_m) along a random direction (camera frame). T_init = perturbation @ T_true."""
   axis, direction = rng.normal(size=3), rng.normal(size=3)
-  D = _rotation(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(*rot_deg)))
+  D = rotation(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(*rot_deg)))
   D[:3, 3] = direction / np.linalg.norm(direction) * rng.uniform(*trans_m)
   return D
-
-
-def _cost(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
-          config: ClassicalConfig) -> jax.Array:
-  """Mean robust cost of one pose at one level; points out of view count as residual 1."""
-  h, w = level.image_features.shape[:2]
-  uv, valid = geo.project(geo.transform(T, points), K, (h, w), config.border)
-  r = jnp.where(valid, geo.bilinear_sample(level.image_features, uv)[0][:, 0], 1.0)
-  rho, _ = config.robust(r * r)
-  return jnp.sum(level.point_weights * rho) / jnp.maximum(jnp.sum(level.point_weights), 1e-9)
-
-
-@functools.lru_cache(maxsize=8)
-def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
-  """jit: (starts [S, 4, 4], points [N, 3], levels (unbatched), K [3, 3]) ->
-  (T_stages [S, stages, 4, 4], failed [S], cost [S])."""
-  align_config = config.align_config()
-  damping = jnp.asarray([np.where(FREE[free], config.damping, FROZEN)
-                         for _, free in config.stages], jnp.float32)
-  last = config.stages[-1][0]
-
-  def one(T, P, levels, K):
-    staged = [jax.tree.map(lambda x: x[None], levels[i]) for i, _ in config.stages]
-    out = refine(T[None], P[None], staged, K[None], canvas, align_config, damping)
-    K_last = level_intrinsics(K, canvas, levels[last].image_features.shape[:2])
-    return out.T_levels[:, 0], out.failed[0], _cost(out.T_cam_scan[0], P, levels[last], K_last,
-                                                     config)
-
-  return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
-
-
-def _padded(points: np.ndarray, weights: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-  P, w = np.zeros((n, 3), np.float32), np.zeros(n, np.float32)
-  P[:, 2] = 1.0  # padding: zero weight, in front of the camera
-  P[:len(points)], w[:len(points)] = points, weights
-  return P, w
-
-
-def _solve(T_init: np.ndarray, sel: np.ndarray, w: np.ndarray, K: np.ndarray,
-           feats: list[np.ndarray], pix_w: list[np.ndarray], canvas: tuple[int, int],
-           config: ClassicalConfig) -> tuple[np.ndarray, float] | None:
-  """All starts through the batched engine: (T_stages [S, 4, 4], cost) of the best, or None."""
-  P, w_pad = _padded(sel, w, config.max_points)
-  zeros = jnp.zeros((config.max_points, 1), jnp.float32)
-  levels = [PyramidLevel(zeros, jnp.asarray(w_pad), jnp.asarray(f), jnp.asarray(pw))
-            for f, pw in zip(feats, pix_w)]
-  starts = np.stack([_rotation(o) @ T_init
-                     for o in start_rotations(config.start_spacing_deg, config.start_steps)])
-  out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
-                                jnp.asarray(K, jnp.float32))
-  T_all, failed, cost = (np.asarray(x) for x in out)
-  ok = ~failed & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3))
-  if not ok.any():
-    return None
-  best = int(np.argmin(np.where(ok, cost, np.inf)))
-  return T_all[best].astype(np.float64), float(cost[best])
-
-
-def register_classical(image: np.ndarray, K: np.ndarray, points: np.ndarray,
-                       T_init: np.ndarray, config: ClassicalConfig = ClassicalConfig()
-                       ) -> ClassicalResult:
-  """Refine T_cam_scan [4, 4] from a nearby T_init by aligning scan depth edges to image edges.
-
-  image uint8 [H, W, 3] RGB; K [3, 3] at that resolution; points [N, 3] in the scan frame (its
-  origin is the sensor, from which ranges are measured); T_init [4, 4] maps scan points into
-  the camera. Raises ValueError naming a bad input. Never returns NaN: on failure (too few
-  edge points, or every start hit a solver failure) T_cam_scan = T_init, failed = True and
-  cost = inf.
-  """
-  image, K, points, T_init = (np.asarray(x) for x in (image, K, points, T_init))
-  _check_inputs(image, K, points, T_init)
-  K, T_init, points = (np.asarray(x, np.float64) for x in (K, T_init, points))
-  feats, pix_w, canvas = image_feature_maps(image, config)
-  sel, w, jump = edge_points(points, T_init, K, image.shape[:2], config)
-  solved = None
-  if len(sel) >= config.min_edge_points:
-    solved = _solve(T_init, sel, w, K, feats, pix_w, canvas, config)
-  if solved is None:
-    stages = np.broadcast_to(T_init, (len(config.stages), 4, 4)).copy()
-    return ClassicalResult(T_init.copy(), stages, True, float("inf"), feats, sel, w, jump)
-  T_stages, cost = solved
-  return ClassicalResult(T_stages[-1], T_stages, False, cost, feats, sel, w, jump)

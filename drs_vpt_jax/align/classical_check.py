@@ -1,34 +1,44 @@
-"""Whether a classical-mode refinement can be trusted: evidence, not hope (issue 19, one frame).
+"""Whether a classical-mode calibration can be trusted: evidence, not hope (issue 19).
 
-A refinement is accepted only when the tool can show it is better than its start:
-  - the robust chamfer cost at the result (the last stage's level, the same edge points and
-    weights) must fall below the cost at the start by `min_decrease` (relative); a start the
-    tool cannot improve is rejected and returned unchanged;
-  - the Gauss-Newton Hessian of that cost at the result, J^T W J over the 6-DoF left twist of
-    the camera (W: the point weights times the robust kernel's IRLS weights), says which
-    directions the edges constrain. Rotations are scaled by the median depth of the edge points
-    (a rotation moves points by about depth x angle), so the eigenvalues compare; a direction
-    whose eigenvalue is below `weak_ratio` x the largest is reported `unconstrained`, with its
-    dominant axes (t_z: along the optical axis); the result's move along it is taken back to
-    the start (the edges do not say where it is) before the cost test, and the verdict says so;
+A result (`align.calibrate`, one frame or many) is accepted only when the tool can show it is
+better than its start:
+  - the robust chamfer cost at the result, pooled over the frames (the last stage's level, the
+    same edge points and weights), must fall below the cost at the start by `min_decrease`
+    (relative); a start the tool cannot improve is rejected and returned unchanged;
+  - the Gauss-Newton Hessian of that cost at the result, sum_f J_f^T W_f J_f over the 6-DoF left
+    twist of the camera (W: the point weights times the robust kernel's IRLS weights), says
+    which directions the edges constrain. Rotations are scaled by the median depth of the edge
+    points (a rotation moves points by about depth x angle), so the eigenvalues compare; a
+    direction whose eigenvalue is below `weak_ratio` x the largest is reported
+    `unconstrained`, with its dominant axes (t_z: along the optical axis); the result's move
+    along it is taken back to the start (the edges do not say where it is) before the cost
+    test, and the verdict says so;
   - sigma: per axis, sqrt(2 cost_rise diag(H^-1)) in metres and degrees: the move that raises
     the mean cost by cost_rise (a scale, not a calibrated covariance). When the translation's
     exceeds max_translation_sigma, as on every single KITTI frame measured (0.08-0.2 m), the
-    translation is kept at the start and only the rotation is refined: a single frame's edges
-    do not pin it at the centimetre level (the multi-frame mode is for that).
+    translation is kept at the start and only the rotation is refined;
+  - with `min_subset_frames` frames or more, agreement of independent subsets: the even and
+    the odd frames are calibrated alone from the same start, and their corrections must agree
+    with each other within `max_subset_deg` (and `max_subset_m` where the translation is
+    refined); a pull that only some frames feel (a shadow edge, a mismatched contour) is not a
+    calibration.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.classical import ClassicalConfig, ClassicalResult, canvas_hw
+from drs_vpt_jax.align import calibrate
+from drs_vpt_jax.align.calibrate import Calibration, Frame
+from drs_vpt_jax.align.classical import ClassicalConfig
+from drs_vpt_jax.align.gauss_newton import PyramidLevel
 from drs_vpt_jax.align.refine import level_intrinsics
 
 AXES = ("t_x", "t_y", "t_z (along the optical axis)", "r_x (pitch)", "r_y (yaw)",
@@ -41,101 +51,154 @@ class CheckConfig:
   weak_ratio: float = 1e-2  # eigenvalue / largest below this: an unconstrained direction
   cost_rise: float = 0.01  # sigma: the move that raises the mean cost (in [0, 1]) this much
   max_translation_sigma: float = 0.05  # metres; above it the translation is kept at the start
+  min_subset_frames: int = 4  # frames in the solve from which the halves must agree
+  max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
+  max_subset_m: float = 0.05  # their translation difference, where the translation is refined
 
 
 class Verdict(NamedTuple):
   status: str  # "improved", "unconstrained" or "rejected"
   reason: str  # one line for the user
-  T_cam_scan: np.ndarray  # [4, 4] the result, or the start when rejected
+  T_cam_scan: np.ndarray  # [F, 4, 4] the result, or the start when rejected
   cost_start: float
   cost_result: float
   sigma: dict[str, float]  # per axis: t_* in metres, r_* in degrees
   weak: tuple[str, ...]  # the unconstrained directions' dominant axes
+  subsets: dict[str, float]  # the halves' disagreement (rot_deg, trans_m); empty if not run
 
 
-def _residuals(xi: jax.Array, T: np.ndarray, points: np.ndarray, fmap: np.ndarray, K: np.ndarray,
+def _residuals(xi: jax.Array, T: jax.Array, points: jax.Array, fmap: jax.Array, K: jax.Array,
                border: float) -> jax.Array:
-  """[M] chamfer values of the points under exp(xi) T (1 where out of view)."""
+  """[M] chamfer values of one frame's points under exp(xi) T (1 where out of view)."""
   h, w = fmap.shape[:2]
-  T_xi = geo.compose(geo.se3_exp(xi), jnp.asarray(T, jnp.float32))
-  uv, valid = geo.project(geo.transform(T_xi, jnp.asarray(points, jnp.float32)), K, (h, w), border)
-  return jnp.where(valid, geo.bilinear_sample(jnp.asarray(fmap), uv)[0][:, 0], 1.0)
+  uv, valid = geo.project(geo.transform(geo.compose(geo.se3_exp(xi), T), points), K, (h, w),
+                          border)
+  return jnp.where(valid, geo.bilinear_sample(fmap, uv)[0][:, 0], 1.0)
 
 
-def cost_and_hessian(T: np.ndarray, points: np.ndarray, weights: np.ndarray, fmap: np.ndarray,
-                     K: np.ndarray, config: ClassicalConfig) -> tuple[float, np.ndarray]:
-  """(mean robust cost, Gauss-Newton Hessian [6, 6] of it over the left twist) at T."""
-  Kj = jnp.asarray(K, jnp.float32)
+@functools.partial(jax.jit, static_argnums=4)
+def _sums(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+          config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
+  """(mean robust cost, Gauss-Newton Hessian [6, 6] of it over the shared left twist), pooled
+  over frames: T [F, 4, 4], points [F, N, 3], level [F, ...], K [F, 3, 3] of the level."""
   xi0 = jnp.zeros(6, jnp.float32)
-  r = _residuals(xi0, T, points, fmap, Kj, config.border)
-  J = jax.jacfwd(_residuals)(xi0, T, points, fmap, Kj, config.border)  # [M, 6]
-  rho, irls = config.robust(r * r)
-  w = jnp.asarray(weights, jnp.float32)
-  total = jnp.maximum(jnp.sum(w), 1e-9)
-  H = (J * (w * irls)[:, None]).T @ J / total
-  return float(jnp.sum(w * rho) / total), np.asarray(H, np.float64)
+
+  def frame(T, P, fmap, w, K):
+    r = _residuals(xi0, T, P, fmap, K, config.border)
+    J = jax.jacfwd(_residuals)(xi0, T, P, fmap, K, config.border)  # [N, 6]
+    rho, irls = config.robust(r * r)
+    return jnp.sum(w * rho), jnp.sum(w), (J * (w * irls)[:, None]).T @ J
+
+  cost, weight, H = jax.vmap(frame)(T, points, level.image_features, level.point_weights, K)
+  total = jnp.maximum(jnp.sum(weight), 1e-9)
+  return jnp.sum(cost) / total, jnp.sum(H, 0) / total
 
 
-def check(result: ClassicalResult, T_init: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
-          config: ClassicalConfig = ClassicalConfig(), rules: CheckConfig = CheckConfig()
-          ) -> Verdict:
-  """The verdict on a refinement (module docstring); a failed one is rejected."""
-  T_init = np.asarray(T_init, np.float64)
+class _Problem(NamedTuple):
+  """The used frames' edge points and last-level maps, stacked as the solver stacks them."""
+  used: np.ndarray  # [F] bool
+  points: np.ndarray  # [F_used, N, 3]
+  level: PyramidLevel
+  K: jax.Array  # [F_used, 3, 3] of the level
+
+  def cost(self, T: np.ndarray, config: ClassicalConfig) -> tuple[float, np.ndarray]:
+    c, H = _sums(jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points), self.level,
+                 self.K, config)
+    return float(c), np.asarray(H, np.float64)
+
+  def median_depth(self, T: np.ndarray) -> float:
+    """Of the weighted edge points in their cameras under T [F, 4, 4]."""
+    w = np.asarray(self.level.point_weights) > 0
+    cam = np.einsum("fij,fnj->fni", T[self.used, :3, :3], self.points) + T[self.used, None, :3, 3]
+    return float(np.median(cam[..., 2][w])) if w.any() else 1.0
+
+
+def _problem(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig) -> _Problem:
+  kept = np.flatnonzero(result.used)
+  points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
+  level = levels[config.stages[-1][0]]
+  K = np.stack([np.asarray(frames[k].K, np.float32) for k in kept])
+  K_level = level_intrinsics(jnp.asarray(K), result.canvas, level.image_features.shape[1:3])
+  return _Problem(result.used, points, level, K_level)
+
+
+def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig(),
+          rules: CheckConfig = CheckConfig()) -> Verdict:
+  """The verdict on a calibration of `frames` (module docstring); a failed one is rejected."""
+  T_init = np.stack([np.asarray(f.T_init, np.float64) for f in frames])
   if result.failed:
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
-                   "start solved); the start is kept", T_init, np.inf, np.inf, {}, ())
-  last = config.stages[-1][0]
-  fmap = result.image_features[last]
-  K_level = np.asarray(level_intrinsics(jnp.asarray(K, jnp.float32),
-                                        canvas_hw(image_hw, config.canvas_multiple),
-                                        fmap.shape[:2]))
-  cost = lambda T: cost_and_hessian(T, result.points, result.point_weights, fmap, K_level, config)
-  c0, _ = cost(T_init)
-  _, H = cost(result.T_cam_scan)
-  sigma, weak, weak_vectors = _observability(H, result.points, result.T_cam_scan, rules)
-  T = _keep_start_along(weak_vectors, result.T_cam_scan, T_init, result.points)
+                   "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {})
+  problem = _problem(result, frames, config)
+  c0, _ = problem.cost(T_init, config)
+  _, H = problem.cost(result.T_cam_scan, config)
+  depth = problem.median_depth(result.T_cam_scan)
+  sigma, weak, weak_vectors = _observability(H, depth, rules)
+  D = _keep_start_along(weak_vectors, result.correction, depth)
   loose = max(sigma["t_x"], sigma["t_y"], sigma["t_z"]) > rules.max_translation_sigma
-  if loose:  # one frame's edges do not pin the translation: the rotation alone is refined
-    T = T.copy()
-    T[:3, 3] = T_init[:3, 3]
+  if loose:  # the edges do not pin the translation: the rotation alone is refined
     weak = tuple(dict.fromkeys(weak + ("translation",)))
-  c1, _ = cost(T)
+  T = _corrected(D, T_init, keep_translation=loose)
+  c1, _ = problem.cost(T, config)
+  keep = lambda reason, subsets={}: Verdict("rejected", f"rejected: {reason}; the start is kept",
+                                            T_init, c0, c1, sigma, weak, subsets)
   if not c1 < c0 * (1.0 - rules.min_decrease):
-    return Verdict("rejected", f"rejected: the cost did not fall by {100 * rules.min_decrease:g} % "
-                   f"({c0:.4f} -> {c1:.4f}); the start is kept", T_init, c0, c1, sigma, weak)
+    return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
+  subsets = {}
+  if result.used.sum() >= rules.min_subset_frames:
+    subsets = _subset_disagreement(frames, result.used, config)
+    if subsets["rot_deg"] > rules.max_subset_deg or (
+        not loose and subsets["trans_m"] > rules.max_subset_m):
+      return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
+                  f"{subsets['trans_m']:.3f} m", subsets)
   if weak:
     return Verdict("unconstrained", f"unconstrained: {', '.join(weak)} (the edges hardly "
                    f"constrain it: kept at the start); cost {c0:.4f} -> {c1:.4f}", T, c0, c1,
-                   sigma, weak)
-  return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}", T, c0, c1, sigma, weak)
+                   sigma, weak, subsets)
+  return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}", T, c0, c1, sigma, weak,
+                 subsets)
 
 
-def _scale(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.ndarray:
+  """D T_init,f [F, 4, 4], with each frame's start translation where keep_translation."""
+  T = D @ T_init
+  if keep_translation:
+    T[:, :3, 3] = T_init[:, :3, 3]
+  return T
+
+
+def _subset_disagreement(frames: Sequence[Frame], used: np.ndarray, config: ClassicalConfig
+                         ) -> dict[str, float]:
+  """The even and the odd used frames calibrated alone: their corrections' difference."""
+  kept = np.flatnonzero(used)
+  D = [calibrate.calibrate([frames[k] for k in half], config).correction
+       for half in (kept[0::2], kept[1::2])]
+  delta = D[0] @ np.linalg.inv(D[1])
+  angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
+  return {"rot_deg": float(angle), "trans_m": float(np.linalg.norm(delta[:3, 3]))}
+
+
+def _scale(depth: float) -> np.ndarray:
   """diag [6] scaling the twist's rotation by the points' median depth (rotation in metres)."""
-  cam = points @ T[:3, :3].T + T[:3, 3]
-  depth = float(np.median(cam[:, 2])) if len(cam) else 1.0
   return np.array([1.0, 1.0, 1.0, 1.0 / depth, 1.0 / depth, 1.0 / depth])
 
 
-def _keep_start_along(weak_vectors: np.ndarray, T: np.ndarray, T_start: np.ndarray,
-                      points: np.ndarray) -> np.ndarray:
-  """T with its move from T_start taken out along the weak directions (scaled twist space)."""
+def _keep_start_along(weak_vectors: np.ndarray, D: np.ndarray, depth: float) -> np.ndarray:
+  """The correction D [4, 4] with its move taken out along the weak directions (scaled twist)."""
   if not len(weak_vectors):
-    return T
-  s = _scale(points, T)
-  delta = np.asarray(geo.se3_log(jnp.asarray(T @ np.linalg.inv(T_start), jnp.float32)),
-                     np.float64) / s  # scaled coordinates
+    return D
+  s = _scale(depth)
+  delta = np.asarray(geo.se3_log(jnp.asarray(D, jnp.float32)), np.float64) / s
   delta -= weak_vectors @ (weak_vectors.T @ delta)
-  return np.asarray(geo.se3_exp(jnp.asarray(delta * s, jnp.float32)), np.float64) @ T_start
+  return np.asarray(geo.se3_exp(jnp.asarray(delta * s, jnp.float32)), np.float64)
 
 
-def _observability(H: np.ndarray, points: np.ndarray, T: np.ndarray, rules: CheckConfig
+def _observability(H: np.ndarray, depth: float, rules: CheckConfig
                    ) -> tuple[dict[str, float], tuple[str, ...], np.ndarray]:
   """(per-axis sigma, dominant axes of the weak directions, those directions [6, k] in the
   scaled twist) of a Hessian [6, 6] (sigma at unit cost: scale it by the cost)."""
-  S = np.diag(_scale(points, T))  # scaled y = twist / scale: H_y = S H S
-  Hs = S @ H @ S
-  values, vectors = np.linalg.eigh(Hs)
+  S = np.diag(_scale(depth))  # scaled y = twist / scale: H_y = S H S
+  values, vectors = np.linalg.eigh(S @ H @ S)
   top = max(float(values[-1]), 1e-30)
   low = [k for k in range(6) if values[k] < rules.weak_ratio * top]
   weak = tuple(dict.fromkeys(AXES[int(np.argmax(np.abs(vectors[:, k])))] for k in low))

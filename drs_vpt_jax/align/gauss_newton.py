@@ -116,25 +116,24 @@ def _summed_blocks(T: Array, points: Array, level: PyramidLevel, K: Array, chunk
   return jax.lax.scan(add, zero, xs)[0]
 
 
-def gn_step(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
-            config: AlignConfig) -> tuple[Array, Array, NormalEquations]:
-  """One IRLS Gauss-Newton step at T [4, 4] for one element: (xi [6], ok, normal equations)."""
-  ne = accumulate_normal_equations(T, points, level, K, config)
+def _damped(ne: NormalEquations, damping: Array, config: AlignConfig
+            ) -> tuple[Array, Array, NormalEquations]:
   xi, ok = damped_step(ne.H, ne.g, damping, config.rcond)
   return xi, ok & (ne.num_valid >= config.min_points), ne
 
 
-def gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
-                 config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
-  """`config.num_iters` iterations at one level for one element: (T, failed, trace).
+def gn_step(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
+            config: AlignConfig) -> tuple[Array, Array, NormalEquations]:
+  """One IRLS Gauss-Newton step at T [4, 4] for one element: (xi [6], ok, normal equations)."""
+  return _damped(accumulate_normal_equations(T, points, level, K, config), damping, config)
 
-  T_init [4, 4]; points [N, 3]; level unbatched; K [3, 3] of this level; damping [6].
-  """
-  points, level = pad_points(points, level, config.points_per_chunk(points.shape[0]))
 
+def _iterate(step, T_init: Array, config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
+  """`config.num_iters` left updates T <- exp(xi) T under lax.scan, step(T) -> (xi, ok, ne);
+  after a failed step xi = 0 for the rest of the level."""
   def body(carry, _):
     T, failed = carry
-    xi, ok, ne = gn_step(T, points, level, K, damping, config)
+    xi, ok, ne = step(T)
     failed = failed | ~ok
     xi = jnp.where(failed, 0.0, xi)
     trace = LevelTrace(ne.cost, ne.num_valid, jnp.sqrt(jnp.sum(xi**2)))
@@ -145,3 +144,34 @@ def gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Array, da
   init = (T_init, jnp.zeros((), bool))
   (T, failed), trace = jax.lax.scan(body, init, None, length=config.num_iters)
   return T, failed, trace
+
+
+def gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
+                 config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
+  """`config.num_iters` iterations at one level for one element: (T, failed, trace).
+
+  T_init [4, 4]; points [N, 3]; level unbatched; K [3, 3] of this level; damping [6].
+  """
+  points, level = pad_points(points, level, config.points_per_chunk(points.shape[0]))
+  return _iterate(lambda T: gn_step(T, points, level, K, damping, config), T_init, config)
+
+
+def shared_gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Array,
+                        damping: Array, config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
+  """`gauss_newton` for F frames of one rig that share one left correction: each step solves
+  the frames' summed normal equations, so a frame counts by its information, and moves every
+  frame by the same exp(xi): T_f <- exp(xi) T_f. (T [F, 4, 4], failed, trace of the sums).
+
+  T_init [F, 4, 4] (one extrinsic guess per frame: equal for a rig with one calibration);
+  points [F, N, 3]; level batched over frames [F, ...]; K [F, 3, 3] of this level; damping [6].
+  """
+  chunk = config.points_per_chunk(points.shape[1])
+  points, level = jax.vmap(lambda p, l: pad_points(p, l, chunk))(points, level)
+  frame = lambda args: accumulate_normal_equations(*args, config)
+  per_frame = jax.lax.map if config.batch_mode == "map" else lambda f, xs: jax.vmap(f)(xs)
+
+  def step(T):
+    ne = per_frame(frame, (T, points, level, K))
+    return _damped(jax.tree.map(lambda x: jnp.sum(x, 0), ne), damping, config)
+
+  return _iterate(step, T_init, config)

@@ -1,0 +1,184 @@
+"""Classical-mode calibration over one or many frames of a rig: one extrinsic correction for all.
+
+A frame is an image + sweep pair with its guess T_init of T_cam_scan. The frames share one
+left correction D (camera frame): T_f = D T_init,f, so a rig whose frames carry one
+calibration gets one extrinsic, and frames whose calibration files differ slightly (KITTI's
+per-drive files) are corrected together. Every Gauss-Newton step solves the frames' summed
+normal equations (`align.gauss_newton.shared_gauss_newton`): a frame weighs by its information
+(its edge points and how sharply the image edges pull them), not by a hand-set weight, and a
+frame with few depth edges in view simply adds little. Frames with fewer than
+`min_edge_points` edge points are left out of the solve (`Calibration.used`).
+
+The search is `align.classical`'s: a grid of start rotations about the guess (applied to every
+frame alike), all refined in one batched, jitted call; staged levels and free parameters;
+the lowest pooled cost wins. Image features and scan edges are computed once per frame on the
+host; the iterations are one compiled program per (frame count, canvas, config), so a frame
+costs about what one frame's refinement costs.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align import classical
+from drs_vpt_jax.align.classical import FREE, FROZEN, ClassicalConfig
+from drs_vpt_jax.align.gauss_newton import PyramidLevel, shared_gauss_newton
+from drs_vpt_jax.align.refine import level_intrinsics
+
+
+class Frame(NamedTuple):
+  """One image + sweep pair of the rig."""
+  image: np.ndarray  # uint8 [H, W, 3] RGB
+  K: np.ndarray  # [3, 3] at the image's resolution
+  points: np.ndarray  # [N, 3] scan frame (its origin is the sensor)
+  T_init: np.ndarray  # [4, 4] the guess of T_cam_scan
+
+
+class FrameEdges(NamedTuple):
+  """What the solve sees of one frame (`classical.image_feature_maps`, `classical.edge_points`)."""
+  image_features: list[np.ndarray]  # per level [h, w, 1] chamfer map F_I (common canvas)
+  pixel_weights: list[np.ndarray]  # per level [h, w], 0 off the image
+  points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
+  point_weights: np.ndarray  # [M]
+  discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
+
+
+class Calibration(NamedTuple):
+  T_cam_scan: np.ndarray  # [F, 4, 4] = correction @ T_init,f; the guesses where failed
+  correction: np.ndarray  # [4, 4] the shared left correction D (identity where failed)
+  T_stages: np.ndarray  # [S, F, 4, 4] after each stage (of the winning start)
+  failed: bool  # no frame with enough edge points, or no start solved without a failure
+  cost: float  # pooled mean robust cost at the last stage's level (inf if failed)
+  edges: tuple[FrameEdges, ...]  # per frame
+  used: np.ndarray  # [F] bool: the frame had min_edge_points and entered the solve
+  canvas: tuple[int, int]  # (H', W') every frame's maps are padded to
+
+
+def _checked(frame: Frame, index: int | None) -> Frame:
+  """The frame as float64 arrays (uint8 image), or ValueError naming the input and frame."""
+  image, K, points, T_init = (np.asarray(x) for x in frame)
+  try:
+    classical.check_inputs(image, K, points, T_init)
+  except ValueError as e:
+    if index is None:
+      raise
+    raise ValueError(f"frame {index}: {e}") from None
+  return Frame(image, *(np.asarray(x, np.float64) for x in (K, points, T_init)))
+
+
+def frame_edges(frame: Frame, canvas: tuple[int, int], config: ClassicalConfig) -> FrameEdges:
+  """The chamfer maps (on `canvas`) and the depth-edge points of one checked frame."""
+  feats, pix_w, _ = classical.image_feature_maps(frame.image, config, canvas)
+  sel, w, jump = classical.edge_points(frame.points, frame.T_init, frame.K,
+                                       frame.image.shape[:2], config)
+  return FrameEdges(feats, pix_w, sel, w, jump)
+
+
+def pooled_cost(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+                config: ClassicalConfig) -> jax.Array:
+  """Mean robust cost over all frames' weighted edge points, T [F, 4, 4], level [F, ...];
+  points out of view count as residual 1."""
+  def sums(T, P, f, w, K):
+    uv, valid = geo.project(geo.transform(T, P), K, f.shape[:2], config.border)
+    r = jnp.where(valid, geo.bilinear_sample(f, uv)[0][:, 0], 1.0)
+    return jnp.sum(w * config.robust(r * r)[0]), jnp.sum(w)
+
+  cost, weight = jax.vmap(sums)(T, points, level.image_features, level.point_weights, K)
+  return jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9)
+
+
+@functools.lru_cache(maxsize=8)
+def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
+  """jit: (starts [S, F, 4, 4], points [F, N, 3], levels [F, ...] per level, K [F, 3, 3]) ->
+  (T_stages [S, stages, F, 4, 4], failed [S], cost [S])."""
+  align_config = config.align_config()
+  damping = [jnp.asarray(np.where(FREE[free], config.damping, FROZEN), jnp.float32)
+             for _, free in config.stages]
+  last = config.stages[-1][0]
+  K_of = lambda K, level: level_intrinsics(K, canvas, level.image_features.shape[1:3])
+
+  def one(T, P, levels, K):
+    stages, failed = [], jnp.zeros((), bool)
+    for (i, _), lam in zip(config.stages, damping):
+      T, failed_i, _ = shared_gauss_newton(T, P, levels[i], K_of(K, levels[i]), lam,
+                                           align_config)
+      stages.append(T)
+      failed = failed | failed_i
+    return jnp.stack(stages), failed, pooled_cost(T, P, levels[last], K_of(K, levels[last]),
+                                                  config)
+
+  return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+
+
+def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
+             ) -> tuple[np.ndarray, list[PyramidLevel]]:
+  """Points [F, max_points, 3] (padding: zero weight, in front of the camera) and the levels."""
+  n = config.max_points
+  P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
+  P[..., 2] = 1.0
+  for f, e in enumerate(edges):
+    P[f, :len(e.points)], w[f, :len(e.points)] = e.points, e.point_weights
+  zeros = jnp.zeros((len(edges), n, 1), jnp.float32)
+  levels = [PyramidLevel(zeros, jnp.asarray(w), jnp.asarray(np.stack([e.image_features[i]
+                                                                      for e in edges])),
+                         jnp.asarray(np.stack([e.pixel_weights[i] for e in edges])))
+            for i in range(len(config.level_scales))]
+  return P, levels
+
+
+def _solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[int, int],
+           config: ClassicalConfig) -> tuple[np.ndarray, float] | None:
+  """All starts through the batched engine: (T_stages [S, F, 4, 4], cost) of the best, or None."""
+  P, levels = stacked(edges, config)
+  T_init = np.stack([f.T_init for f in frames])
+  starts = np.stack([classical.rotation(o) @ T_init for o in
+                     classical.start_rotations(config.start_spacing_deg, config.start_steps)])
+  K = np.stack([f.K for f in frames])
+  out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
+                                jnp.asarray(K, jnp.float32))
+  T_all, failed, cost = (np.asarray(x) for x in out)
+  ok = ~failed & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3, 4))
+  if not ok.any():
+    return None
+  best = int(np.argmin(np.where(ok, cost, np.inf)))
+  return T_all[best].astype(np.float64), float(cost[best])
+
+
+def correction_of(T: np.ndarray, T_init: np.ndarray) -> np.ndarray:
+  """The left correction D [4, 4] with T = D T_init (of frame 0; all frames share it)."""
+  return np.asarray(T[0], np.float64) @ np.linalg.inv(np.asarray(T_init[0], np.float64))
+
+
+def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig()
+              ) -> Calibration:
+  """Refine the extrinsic of F >= 1 frames from their nearby guesses (module docstring).
+
+  Raises ValueError naming a bad input (and its frame). Never returns NaN: on failure the
+  guesses are returned, failed = True and cost = inf.
+  """
+  if not len(frames):
+    raise ValueError("frames: give at least one image + scan pair")
+  frames = [_checked(f, i if len(frames) > 1 else None) for i, f in enumerate(frames)]
+  canvas = tuple(int(max(s)) for s in zip(*(classical.canvas_hw(f.image.shape[:2],
+                                                                 config.canvas_multiple)
+                                            for f in frames)))
+  edges = tuple(frame_edges(f, canvas, config) for f in frames)
+  used = np.array([len(e.points) >= config.min_edge_points for e in edges])
+  T_init = np.stack([f.T_init for f in frames])
+  solved = None
+  if used.any():
+    kept = [k for k in range(len(frames)) if used[k]]
+    solved = _solve([frames[k] for k in kept], [edges[k] for k in kept], canvas, config)
+  if solved is None:
+    stages = np.broadcast_to(T_init, (len(config.stages),) + T_init.shape).copy()
+    return Calibration(T_init.copy(), np.eye(4), stages, True, float("inf"), edges, used, canvas)
+  T_kept, cost = solved
+  D = [correction_of(T, T_init[used]) for T in T_kept]  # per stage
+  stages = np.stack([d @ T_init for d in D])
+  return Calibration(stages[-1], D[-1], stages, False, cost, edges, used, canvas)
