@@ -24,3 +24,35 @@ def test_the_move_along_a_weak_direction_is_taken_back():
   kept = _keep_start_along(vectors, D, DEPTH)
   np.testing.assert_allclose(kept[:3, 3], [0.1, -0.2, 0.0], atol=1e-6)
   np.testing.assert_allclose(kept[:3, :3], np.eye(3), atol=1e-6)
+
+
+def test_frames_whose_halves_disagree_are_rejected():
+  """Four real KITTI frames of one calibration, the odd ones' scans turned by 1.2 deg (as if
+  from another rig): each half alone finds its own correction, so the joint result is refused
+  and the start kept, though its pooled cost fell."""
+  import os
+
+  from drs_vpt_jax.align import calibrate, classical, classical_check
+  from drs_vpt_jax.data import kitti
+  real = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata")
+  if not os.path.isdir(real):
+    import pytest
+    pytest.skip(f"real KITTI frames not found at {real}")
+  samples = [kitti.KittiObject(os.path.join(real, "kitti_object_more"))[i] for i in range(3)]
+  samples.append(kitti.KittiObject(os.path.join(real, "kitti_object"))[1])
+  D = classical.rotation(np.deg2rad([0.9, -1.0, 0.0]))  # the shared error of the guess
+  other_rig = classical.rotation(np.deg2rad([1.2, 0.0, 0.0]))
+  frames = []
+  for k, s in enumerate(samples):
+    T = s.T_cam0_scan.astype(np.float64)
+    points = s.points.astype(np.float64)
+    if k % 2:  # the camera sees these scans as if the extrinsic were other_rig @ T
+      M = np.linalg.inv(T) @ other_rig @ T  # in the scan frame
+      points = points @ M[:3, :3].T + M[:3, 3]
+    frames.append(calibrate.Frame(s.images[0], s.intrinsics[0], points, D @ T))
+  config = classical.ClassicalConfig(start_steps=(1, 1, 0))
+  result = calibrate.calibrate(frames, config)
+  verdict = classical_check.check(result, frames, config)
+  assert verdict.status == "rejected" and "disagree" in verdict.reason, verdict.reason
+  assert verdict.subsets["rot_deg"] > 0.5
+  np.testing.assert_array_equal(verdict.T_cam_scan, np.stack([f.T_init for f in frames]))

@@ -201,3 +201,41 @@ def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
   T, T0 = np.asarray(record["T_cam0_scan"]), np.asarray(record["T_init"])
   np.testing.assert_allclose(T[:3, 3], T0[:3, 3])
   assert record["errors"]["result"]["rot_deg"] < record["errors"]["init"]["rot_deg"]
+
+
+MORE = os.path.join(os.path.dirname(REAL), "..", "kitti_object_more")
+
+
+def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
+  """The three kitti_object_more frames share one calibration: from one perturbed guess they
+  are solved together (--source), one correction for all, each frame's errors and overlay."""
+  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.data.kitti import read_calibration
+  _, T_true = read_calibration(os.path.join(MORE, "training", "calib", "000003.txt"), 2)
+  np.savetxt(tmp_path / "guess.txt", classical.perturbation(np.random.default_rng(3)) @ T_true)
+  out = tmp_path / "rig"
+  code = register.main(["--mode", "classical", "--source", "kitti_object", "--root", MORE,
+                        "--init-pose", str(tmp_path / "guess.txt"), "--out", str(out)])
+  record = json.load(open(out / "pose.json"))
+  # Measured: 1.48 -> 0.19 deg, "unconstrained: translation" (kept at the start), exit 0.
+  assert code == 0 and record["verdict"]["status"] != "rejected"
+  assert record["verdict"]["frames_used"] == [True] * 3 and len(record["frames"]) == 3
+  poses = [np.asarray(f["T_cam0_scan"]) for f in record["frames"]]
+  for f, T in zip(record["frames"], poses):
+    np.testing.assert_allclose(T, poses[0], atol=1e-9)  # one calibration, one result
+    assert f["errors"]["result"]["rot_deg"] < 0.5 * f["errors"]["init"]["rot_deg"]
+  for k in range(3):
+    assert np.asarray(Image.open(out / f"overlay_frame_{k}.png")).std() > 5.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scan", FRAME["scan"], "--scan", FRAME["scan"], "--image", FRAME["image"]],
+     "pairs each --scan with one --image"),
+    (["--source", "kitti_object", "--root", MORE, "--frames", "0,7"], "has 3 items"),
+    (["--source", "kitti_object", "--root", MORE, "--frames", "a:b"], "--frames: expected"),
+])
+def test_classical_frames_that_do_not_fit_exit_2(tmp_path, capsys, argv, message):
+  argv = ["--mode", "classical", "--calib", FRAME["calib"], "--out", str(tmp_path / "out"), *argv]
+  assert register.main(argv) == 2
+  assert message in capsys.readouterr().err
+  assert not os.path.exists(tmp_path / "out")

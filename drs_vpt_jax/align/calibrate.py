@@ -168,17 +168,24 @@ def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig
   canvas = tuple(int(max(s)) for s in zip(*(classical.canvas_hw(f.image.shape[:2],
                                                                  config.canvas_multiple)
                                             for f in frames)))
-  edges = tuple(frame_edges(f, canvas, config) for f in frames)
+  return solve(frames, tuple(frame_edges(f, canvas, config) for f in frames), canvas, config)
+
+
+def solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[int, int],
+          config: ClassicalConfig) -> Calibration:
+  """`calibrate` on frames whose edges are computed (on `canvas`): the self-check re-solves
+  subsets and other stages with them."""
   used = np.array([len(e.points) >= config.min_edge_points for e in edges])
-  T_init = np.stack([f.T_init for f in frames])
+  T_init = np.stack([np.asarray(f.T_init, np.float64) for f in frames])
   solved = None
   if used.any():
-    kept = [k for k in range(len(frames)) if used[k]]
+    kept = np.flatnonzero(used)
     solved = _solve([frames[k] for k in kept], [edges[k] for k in kept], canvas, config)
   if solved is None:
     stages = np.broadcast_to(T_init, (len(config.stages),) + T_init.shape).copy()
-    return Calibration(T_init.copy(), np.eye(4), stages, True, float("inf"), edges, used, canvas)
+    return Calibration(T_init.copy(), np.eye(4), stages, True, float("inf"), tuple(edges), used,
+                       canvas)
   T_kept, cost = solved
   D = [correction_of(T, T_init[used]) for T in T_kept]  # per stage
   stages = np.stack([d @ T_init for d in D])
-  return Calibration(stages[-1], D[-1], stages, False, cost, edges, used, canvas)
+  return Calibration(stages[-1], D[-1], stages, False, cost, tuple(edges), used, canvas)

@@ -134,11 +134,10 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   _, H = problem.cost(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
-  D = _keep_start_along(weak_vectors, result.correction, depth)
   loose = max(sigma["t_x"], sigma["t_y"], sigma["t_z"]) > rules.max_translation_sigma
   if loose:  # the edges do not pin the translation: the rotation alone is refined
     weak = tuple(dict.fromkeys(weak + ("translation",)))
-  T = _corrected(D, T_init, keep_translation=loose)
+  T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
   c1, _ = problem.cost(T, config)
   keep = lambda reason, subsets={}: Verdict("rejected", f"rejected: {reason}; the start is kept",
                                             T_init, c0, c1, sigma, weak, subsets)
@@ -146,7 +145,7 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
-    subsets = _subset_disagreement(frames, result.used, config)
+    subsets = _subset_disagreement(frames, result, config)
     if subsets["rot_deg"] > rules.max_subset_deg or (
         not loose and subsets["trans_m"] > rules.max_subset_m):
       return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
@@ -167,12 +166,12 @@ def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.
   return T
 
 
-def _subset_disagreement(frames: Sequence[Frame], used: np.ndarray, config: ClassicalConfig
+def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: ClassicalConfig
                          ) -> dict[str, float]:
   """The even and the odd used frames calibrated alone: their corrections' difference."""
-  kept = np.flatnonzero(used)
-  D = [calibrate.calibrate([frames[k] for k in half], config).correction
-       for half in (kept[0::2], kept[1::2])]
+  kept = np.flatnonzero(result.used)
+  D = [calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
+                       result.canvas, config).correction for half in (kept[0::2], kept[1::2])]
   delta = D[0] @ np.linalg.inv(D[1])
   angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
   return {"rot_deg": float(angle), "trans_m": float(np.linalg.norm(delta[:3, 3]))}
