@@ -77,7 +77,8 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict) -> dict:
                                   mean(verdict.T_cam_scan))
   first = timer.setdefault(len(frames), seconds)
   return {"frames": [f[0] for f in frames], "rot_deg": [r0, r1], "trans_m": [t0, t1],
-          "verdict": verdict.status, "reason": verdict.reason, "accepted_rot_deg": r2,
+          "verdict": verdict.status, "reason": verdict.reason, "sigma": verdict.sigma,
+          "frame_costs": verdict.frame_costs, "subsets": verdict.subsets, "accepted_rot_deg": r2,
           "accepted_trans_m": t2, "failed": bool(result.failed),
           "edge_points": [len(e.points) for e in result.edges],
           "seconds": None if first is seconds else seconds}

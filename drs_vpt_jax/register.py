@@ -216,7 +216,7 @@ def run_classical(frames: list) -> tuple[Result, list, object]:
   v = classical_check.check(c, frames, config)
   verdict = {"status": v.status, "reason": v.reason, "cost_start": v.cost_start,
              "cost_result": v.cost_result, "sigma": v.sigma, "unconstrained": list(v.weak),
-             "subsets": v.subsets, "frames_used": c.used.tolist()}
+             "subsets": v.subsets, "frames_used": c.used.tolist(), "frame_costs": v.frame_costs}
   results = []
   for k, (f, e) in enumerate(zip(frames, c.edges)):
     h, w = f.image.shape[:2]

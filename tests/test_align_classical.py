@@ -61,7 +61,7 @@ def test_depth_discontinuity_marks_the_near_side_of_a_jump_only():
       np.rad2deg(np.arcsin(-rays[:, 1]))) < 4.05)
   depth = np.where(box, 10.0, 20.0)  # a box face at z = 10 m before a wall at z = 20 m
   points = rays * (depth / rays[:, 2])[:, None]
-  jump = classical.depth_discontinuity(points).reshape(shape)
+  jump = classical.depth_discontinuity(points)[0].reshape(shape)
   box = box.reshape(shape)
   inner = box & np.roll(box, 1, 0) & np.roll(box, -1, 0) & np.roll(box, 1, 1) & np.roll(box, -1, 1)
   rim = box & ~inner
@@ -75,8 +75,8 @@ def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
   rays, _ = _ray_grid(np.arange(-40, 40.01, 0.2), np.arange(-24, -1.9, 0.4))
   points = rays * (1.7 / -rays[:, 1:2])  # flat ground 1.7 m below the sensor (y down)
   near = np.linalg.norm(points, axis=1) < 50
-  jump = classical.depth_discontinuity(points[near])
-  unfiltered = classical.depth_discontinuity(points[near], max_ramp=1e9)
+  jump = classical.depth_discontinuity(points[near])[0]
+  unfiltered = classical.depth_discontinuity(points[near], max_ramp=1e9)[0]
   relative = lambda j: np.mean(j > np.maximum(0.5, 0.1 * np.linalg.norm(points[near], axis=1)))
   assert relative(unfiltered) > 0.05  # ring-to-ring range steps look like jumps ...
   assert relative(jump) == 0.0  # ... but the opposite ring is nearer by as much: a slope

@@ -57,9 +57,10 @@ def test_forward_is_finite_and_padded_rows_stay_zero(params):
 
 
 def test_permutation_equivariance_and_padding_invariance(params):
-  # One point per voxel (voxel centres), so the voxel choice cannot depend on the input order.
+  # One point per voxel (a lattice of 0.16 m > the 0.15 m voxel: no two points share a voxel
+  # wherever the centring puts the grid), so the voxel choice cannot depend on the input order.
   g = np.unique(np.random.default_rng(2).integers(0, 25, (800, 3)), axis=0)
-  coord = (g + 0.5) * 0.15
+  coord = g * 0.16
   perm = np.random.default_rng(3).permutation(len(coord))
   s1, p1 = _padded(coord)
   s2, p2 = _padded(coord[perm])

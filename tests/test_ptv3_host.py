@@ -80,7 +80,9 @@ def test_grid_sample_keeps_one_point_per_voxel_and_maps_every_point():
   coord = rng.uniform(-3, 3, (4000, 3))
   coord[:500] = coord[500:1000]  # exact duplicates
   s = gs.grid_sample(coord, 0.5, 7)
-  voxel = np.floor(coord / 0.5).astype(int)
+  lo, hi = coord.min(0), coord.max(0)
+  centred = coord - [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]  # Sonata's CenterShift
+  voxel = np.floor(centred / 0.5).astype(int)
   voxel -= voxel.min(0)
   assert len(np.unique(voxel, axis=0)) == len(s.index) == len(s.grid_coord)
   np.testing.assert_array_equal(voxel[s.index], s.grid_coord)  # the kept point is in its voxel
@@ -93,6 +95,27 @@ def test_grid_sample_keeps_one_point_per_voxel_and_maps_every_point():
     gs.grid_sample(np.array([[0.0, np.nan, 0.0]]), 0.1)
   with pytest.raises(ValueError, match="non-empty"):
     gs.grid_sample(np.zeros((0, 3)), 0.1)
+
+
+def test_grid_sample_centres_the_cloud_as_upstream_so_moving_it_changes_no_voxel():
+  """Upstream Sonata centres before voxelising: the voxels of a cloud do not depend on where
+  its frame's origin is. Coordinates on a 1/64 grid and moves by multiples of 1/4 keep every
+  difference exact, so the voxel sets must be equal to the bit; voxelised from the raw
+  coordinates, the same move changes them."""
+  rng = np.random.default_rng(3)
+  coord = rng.integers(-300, 300, (3000, 3)) / 64.0
+  s = gs.grid_sample(coord, 0.5, 1)
+  for move in ([3.25, -7.5, 12.0], [-100.75, 0.25, -0.5]):
+    moved = gs.grid_sample(coord + move, 0.5, 1)
+    np.testing.assert_array_equal(moved.grid_coord, s.grid_coord)
+    np.testing.assert_array_equal(moved.index, s.index)
+    np.testing.assert_allclose(moved.min_coord, s.min_coord + move)
+  raw = lambda c: len(np.unique(np.floor(c / 0.5), axis=0))
+  assert raw(coord + [3.25, -7.5, 12.0]) != raw(coord + [3.0, -7.5, 12.0])  # the move matters
+  # float32 input is centred in float32, as upstream's in-place subtraction does.
+  c32 = coord.astype(np.float32) + np.float32(0.3)
+  shift = gs.center_shift(c32)
+  assert shift.dtype == np.float32 and shift[2] == c32[:, 2].min()
 
 
 def test_adaptive_grid_size():

@@ -77,6 +77,7 @@ class ClassicalConfig:
   min_rel_jump: float = 0.1  # of the point's range
   max_ramp: float = 0.3  # opposite neighbour nearer by more than this x jump: a slope, no edge
   jump_cap: float = 5.0  # metres
+  contour_shift: float = 0.5  # edge points moved this share toward the background ray
   range_limits: tuple[float, float] = (1.0, 80.0)  # metres from the scan origin
   view_margin: float = 0.05  # share of the image size kept around the view at T_init
   min_edge_points: int = 50  # fewer: no refinement, failed
@@ -205,8 +206,9 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
 
 
 def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: float = 1.0,
-                        max_ramp: float = 0.3) -> np.ndarray:
-  """Range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none.
+                        max_ramp: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+  """(range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none;
+  that neighbour's index [N], the point's own where none).
 
   Rays are unit directions from the scan origin and neighbours their k nearest within
   `max_angle_deg`. A jump to neighbour j counts only if j is adjacent (no nearer neighbour
@@ -237,7 +239,10 @@ def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: 
   jump = r_nb - rng[:, None]
   nearer = rng[:, None] - np.take_along_axis(r_nb, opposite, -1)
   ok = ~missing & ~shadowed & has_opposite & (nearer < max_ramp * jump)
-  return np.maximum(np.where(ok, jump, 0.0).max(1, initial=0.0), 0.0)
+  counted = np.where(ok, jump, 0.0)
+  best = np.argmax(counted, 1)
+  across = np.where(counted.max(1) > 0, idx[np.arange(n), best], np.arange(n))
+  return np.maximum(counted.max(1), 0.0), across
 
 
 def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
@@ -245,19 +250,28 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(edge points [M, 3], weights [M] in (0, 1], jump [N] of all points), M <= max_points.
 
-  Discontinuities are computed among the points seen from T_init (plus a margin) only.
+  Discontinuities are computed among the points seen from T_init (plus a margin) only. The
+  contour lies between a foreground point and the background ray next to it (a LiDAR samples
+  it one beam spacing apart: 0.4 deg between KITTI's rows), so each edge point is moved
+  `contour_shift` of the way toward that ray, at its own range: else the points sit inside
+  the objects, and the image edges pull the pose by up to a beam spacing.
   """
   rng = np.linalg.norm(points, axis=1)
   near, far = config.range_limits
-  seen = in_view(points, T_init, K, image_hw, config.view_margin) & (rng > near) & (rng < far)
-  jump = np.zeros(len(points))
-  if seen.sum() > 1:
-    jump[seen] = depth_discontinuity(points[seen], config.neighbours, config.max_neighbour_deg,
-                                     config.max_ramp)
+  seen = np.flatnonzero(in_view(points, T_init, K, image_hw, config.view_margin)
+                        & (rng > near) & (rng < far))
+  jump, across = np.zeros(len(points)), np.arange(len(points))
+  if len(seen) > 1:
+    jump[seen], nb = depth_discontinuity(points[seen], config.neighbours,
+                                         config.max_neighbour_deg, config.max_ramp)
+    across[seen] = seen[nb]
   edge = (jump > config.min_jump) & (jump > config.min_rel_jump * rng)
   weight = np.where(edge, np.sqrt(np.minimum(jump, config.jump_cap) / config.jump_cap), 0.0)
   order = np.argsort(-weight, kind="stable")[:min(config.max_points, int(edge.sum()))]
-  return points[order], weight[order], jump
+  rays = points / np.maximum(rng, 1e-9)[:, None]
+  toward = rays[order] + config.contour_shift * (rays[across[order]] - rays[order])
+  at_contour = toward / np.linalg.norm(toward, axis=1, keepdims=True) * rng[order, None]
+  return at_contour, weight[order], jump
 
 
 # ---------------------------------------------------------------------------------- solver

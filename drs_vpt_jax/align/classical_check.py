@@ -17,11 +17,15 @@ better than its start:
     the mean cost by cost_rise (a scale, not a calibrated covariance). When the translation's
     exceeds max_translation_sigma, as on every single KITTI frame measured (0.08-0.2 m), the
     translation is kept at the start and only the rotation is refined;
-  - with `min_subset_frames` frames or more, agreement of independent subsets: the even and
-    the odd frames are calibrated alone from the same start, and their corrections must agree
-    with each other within `max_subset_deg` (and `max_subset_m` where the translation is
-    refined); a pull that only some frames feel (a shadow edge, a mismatched contour) is not a
-    calibration.
+  - agreement of independent subsets: every frame alone must agree that the result is better
+    than the start (its own cost falls): a pull that only some frames feel (a shadow edge, a
+    contour matched to the wrong image edge) is not a calibration. On the rendered rigs
+    (benchmarks/classical_kitti.py --synthetic 8) this refused the results that ended worse
+    and kept those that improved; and, with `min_subset_frames` frames or more, the even and
+    the odd frames are calibrated alone from the same start and their corrections must agree
+    within `max_subset_deg` (and `max_subset_m` where the translation is refined). Halves of
+    two or three frames disagree by 0.6-2.3 deg even where the joint result is good (the
+    rendered rigs), so the halves are compared only from 8 frames (halves of 4).
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ class CheckConfig:
   weak_ratio: float = 1e-2  # eigenvalue / largest below this: an unconstrained direction
   cost_rise: float = 0.01  # sigma: the move that raises the mean cost (in [0, 1]) this much
   max_translation_sigma: float = 0.05  # metres; above it the translation is kept at the start
-  min_subset_frames: int = 4  # frames in the solve from which the halves must agree
+  min_subset_frames: int = 8  # frames in the solve from which the halves must agree
   max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
   max_subset_m: float = 0.05  # their translation difference, where the translation is refined
 
@@ -65,6 +69,7 @@ class Verdict(NamedTuple):
   sigma: dict[str, float]  # per axis: t_* in metres, r_* in degrees
   weak: tuple[str, ...]  # the unconstrained directions' dominant axes
   subsets: dict[str, float]  # the halves' disagreement (rot_deg, trans_m); empty if not run
+  frame_costs: list  # per used frame [cost at the start, at the result]
 
 
 def _residuals(xi: jax.Array, T: jax.Array, points: jax.Array, fmap: jax.Array, K: jax.Array,
@@ -78,9 +83,10 @@ def _residuals(xi: jax.Array, T: jax.Array, points: jax.Array, fmap: jax.Array, 
 
 @functools.partial(jax.jit, static_argnums=4)
 def _sums(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
-          config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
+          config: ClassicalConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
   """(mean robust cost, Gauss-Newton Hessian [6, 6] of it over the shared left twist), pooled
-  over frames: T [F, 4, 4], points [F, N, 3], level [F, ...], K [F, 3, 3] of the level."""
+  over frames, and each frame's mean cost [F]: T [F, 4, 4], points [F, N, 3], level [F, ...],
+  K [F, 3, 3] of the level."""
   xi0 = jnp.zeros(6, jnp.float32)
 
   def frame(T, P, fmap, w, K):
@@ -91,7 +97,7 @@ def _sums(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
 
   cost, weight, H = jax.vmap(frame)(T, points, level.image_features, level.point_weights, K)
   total = jnp.maximum(jnp.sum(weight), 1e-9)
-  return jnp.sum(cost) / total, jnp.sum(H, 0) / total
+  return jnp.sum(cost) / total, jnp.sum(H, 0) / total, cost / jnp.maximum(weight, 1e-9)
 
 
 class _Problem(NamedTuple):
@@ -101,10 +107,12 @@ class _Problem(NamedTuple):
   level: PyramidLevel
   K: jax.Array  # [F_used, 3, 3] of the level
 
-  def cost(self, T: np.ndarray, config: ClassicalConfig) -> tuple[float, np.ndarray]:
-    c, H = _sums(jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points), self.level,
-                 self.K, config)
-    return float(c), np.asarray(H, np.float64)
+  def cost(self, T: np.ndarray, config: ClassicalConfig
+           ) -> tuple[float, np.ndarray, np.ndarray]:
+    """(pooled mean cost, Hessian [6, 6], each used frame's mean cost) under T [F, 4, 4]."""
+    c, H, per_frame = _sums(jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points),
+                            self.level, self.K, config)
+    return float(c), np.asarray(H, np.float64), np.asarray(per_frame, np.float64)
 
   def median_depth(self, T: np.ndarray) -> float:
     """Of the weighted edge points in their cameras under T [F, 4, 4]."""
@@ -128,21 +136,26 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   T_init = np.stack([np.asarray(f.T_init, np.float64) for f in frames])
   if result.failed:
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
-                   "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {})
+                   "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
   problem = _problem(result, frames, config)
-  c0, _ = problem.cost(T_init, config)
-  _, H = problem.cost(result.T_cam_scan, config)
+  c0, _, f0 = problem.cost(T_init, config)
+  _, H, _ = problem.cost(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
   loose = max(sigma["t_x"], sigma["t_y"], sigma["t_z"]) > rules.max_translation_sigma
   if loose:  # the edges do not pin the translation: the rotation alone is refined
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
-  c1, _ = problem.cost(T, config)
+  c1, _, f1 = problem.cost(T, config)
+  frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason, subsets={}: Verdict("rejected", f"rejected: {reason}; the start is kept",
-                                            T_init, c0, c1, sigma, weak, subsets)
+                                            T_init, c0, c1, sigma, weak, subsets, frame_costs)
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
+  rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
+  if len(frame_costs) > 1 and rose:
+    return keep(f"the cost of frame(s) {', '.join(map(str, rose))} did not fall (pooled "
+                f"{c0:.4f} -> {c1:.4f})")
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
     subsets = _subset_disagreement(frames, result, config)
@@ -153,9 +166,9 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   if weak:
     return Verdict("unconstrained", f"unconstrained: {', '.join(weak)} (the edges hardly "
                    f"constrain it: kept at the start); cost {c0:.4f} -> {c1:.4f}", T, c0, c1,
-                   sigma, weak, subsets)
+                   sigma, weak, subsets, frame_costs)
   return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}", T, c0, c1, sigma, weak,
-                 subsets)
+                 subsets, frame_costs)
 
 
 def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.ndarray:

@@ -1,7 +1,10 @@
 """Voxel grid sampling as Sonata's `GridSample(hash_type="fnv", mode="train")`, and the
 adaptive grid size of DRS-VPT.
 
-Sonata keeps one *random* point per voxel (also at inference) and returns voxels in ascending
+As Sonata's default transform, the cloud is first centred (`CenterShift(apply_z=True)`: x and
+y at the centre of the bounding box, z at its minimum, in the coordinates' own dtype), so the
+voxel set does not depend on where the scan frame's origin lies and equals upstream's for the
+same cloud, grid size and seed. Sonata keeps one *random* point per voxel (also at inference) and returns voxels in ascending
 order of an FNV-style 64-bit hash of their grid coordinates (multiply by the prime, then XOR, per
 axis). Here the random choice takes an explicit seed or `np.random.RandomState`, which draws
 exactly what Sonata's global `np.random.randint` draws after `np.random.seed(seed)`, so a sample
@@ -26,7 +29,7 @@ class GridSample:
   index: np.ndarray  # [M] int64, raw point kept for each voxel
   inverse: np.ndarray  # [N] int64, voxel row of every raw point
   grid_size: float
-  min_coord: np.ndarray  # [3] float, metres: grid origin (floor(coord / size).min * size)
+  min_coord: np.ndarray  # [3] float, metres: the grid's origin in the input frame
 
 
 def fnv_hash(grid_coord: np.ndarray) -> np.ndarray:
@@ -37,6 +40,13 @@ def fnv_hash(grid_coord: np.ndarray) -> np.ndarray:
     for j in range(g.shape[1]):
       h = (h * FNV_PRIME) ^ g[:, j]
   return h
+
+
+def center_shift(coord: np.ndarray) -> np.ndarray:
+  """[3] Sonata's CenterShift(apply_z=True): (x, y) centre of the bounding box, z minimum, in
+  coord's dtype (upstream subtracts it in place from float32 coordinates)."""
+  low, high = coord.min(0), coord.max(0)
+  return np.array([(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, low[2]], coord.dtype)
 
 
 def grid_sample(coord: np.ndarray, grid_size: float,
@@ -50,7 +60,8 @@ def grid_sample(coord: np.ndarray, grid_size: float,
   if not grid_size > 0:
     raise ValueError(f"grid_size must be > 0, got {grid_size}")
   rng = rng if isinstance(rng, np.random.RandomState) else np.random.RandomState(rng)
-  grid = np.floor(coord / np.asarray(grid_size)).astype(np.int64)
+  shift = center_shift(coord)
+  grid = np.floor((coord - shift) / np.asarray(grid_size)).astype(np.int64)
   origin = grid.min(0)
   grid -= origin
   key = fnv_hash(grid)
@@ -61,7 +72,7 @@ def grid_sample(coord: np.ndarray, grid_size: float,
   inverse = np.zeros(len(coord), np.int64)
   inverse[order] = run_of_sorted
   return GridSample(grid[index], index.astype(np.int64), inverse, float(grid_size),
-                    origin * grid_size)
+                    shift + origin * grid_size)
 
 
 def adaptive_grid_size(coord: np.ndarray, is_metric: bool, max_points: int = 20000,
