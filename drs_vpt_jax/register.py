@@ -167,8 +167,10 @@ def classical_frames(args) -> tuple[list, list]:
     else:
       raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
     refs = [T for _, T in calibs]
-    views = [(read_image(i, "--image"), K, read_scan(s, "--scan", args.scan_columns)[0])
-             for (K, _), i, s in zip(calibs, args.image, args.scan)]
+    views = []
+    for (K, _), image, scan in zip(calibs, args.image, args.scan):
+      points = read_scan(scan, "--scan", args.scan_columns)[0]  # the scan first, as learned mode
+      views.append((read_image(image, "--image"), K, points))
   if guess is None and any(T is None for T in refs):
     raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
                      "--init-pose")

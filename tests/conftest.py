@@ -21,9 +21,17 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 HANG_GUARD_S = 3600
 
 
+# The scan pose head's output of the tiny checkpoint: KITTI's Velodyne mount (x forward, z up;
+# quaternion x, y, z, w of R_cam_velo) 0.27 m behind the camera, at scale 1. An untrained head
+# points anywhere, and where it puts the KITTI sweep out of view `register` rightly refuses.
+KITTI_MOUNT_QUAT = (0.5, -0.5, 0.5, 0.5)
+KITTI_MOUNT_T = (0.0, -0.08, -0.27)
+
+
 def _tiny_checkpoint(workdir: str) -> str:
   """A training workdir as train.py writes it (state, data iterator, config) holding the
-  untrained tiny model of configs/mix.py:synthetic at 56 x 70."""
+  untrained tiny model of configs/mix.py:synthetic at 56 x 70, its scan pose head set to
+  output the KITTI mount (KITTI_MOUNT_*)."""
   import json
   import sys
 
@@ -41,6 +49,10 @@ def _tiny_checkpoint(workdir: str) -> str:
   cfg.data.pipeline.image_hw = (56, 70)
   model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
+  head = params["scan_pose_head"]
+  for name, bias in (("fc_rot", KITTI_MOUNT_QUAT), ("fc_t", KITTI_MOUNT_T)):
+    head[name] = {"kernel": jnp.zeros_like(head[name]["kernel"]), "bias": jnp.asarray(bias)}
+  params["scale_head"]["output_proj"]["bias"] = jnp.zeros((1,))
   tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
   state = {"step": jnp.ones((), jnp.int32), "params": params, "opt_state": tx.init(params),
            "rng": jax.random.key_data(jax.random.key(1))}

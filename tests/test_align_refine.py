@@ -204,3 +204,27 @@ def test_map_and_vmap_over_the_batch_agree():
     np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-5)
   with pytest.raises(ValueError, match="batch_mode"):
     align.AlignConfig(batch_mode="pmap")
+
+
+def test_shared_gauss_newton_is_one_correction_for_all_frames():
+  """Frames of two rigs (different T_gt) whose guesses share one error D: the summed normal
+  equations recover D for both. One frame equals `gauss_newton`; a frame given twice equals it
+  given once (H and g double, the Gauss-Newton step does not change)."""
+  from drs_vpt_jax.align.gauss_newton import gauss_newton, shared_gauss_newton
+  p = synthetic.make_problem(7, batch=2, num_points=400, dim=8, image_hw=(60, 80),
+                             level_scales=(1.0,), corr_px=(6.0,))
+  D = synthetic.perturb(jnp.eye(4)[None], 1.5, 0.1, np.random.default_rng(4))[0]
+  T_init = geo.matmul(D, p.T_gt)
+  config = align.AlignConfig(normalize_features=False, num_iters=8)
+  solve = jax.jit(lambda T, P, level, K: shared_gauss_newton(T, P, level, K, 0.0, config))
+  T, failed, _ = solve(T_init, p.points, p.levels[0], p.K)
+  rot, trans = geo.pose_error(T, p.T_gt)
+  assert not bool(failed) and float(jnp.max(rot)) < 1e-3 and float(jnp.max(trans)) < 1e-3
+  one = lambda x: jax.tree.map(lambda a: a[:1], x)
+  T_1, _, _ = solve(T_init[:1], p.points[:1], one(p.levels[0]), p.K[:1])
+  T_gn, _, _ = jax.jit(lambda *a: gauss_newton(*a, 0.0, config))(
+      T_init[0], p.points[0], jax.tree.map(lambda a: a[0], p.levels[0]), p.K[0])
+  np.testing.assert_allclose(np.asarray(T_1[0]), np.asarray(T_gn), atol=1e-6)
+  twice = lambda x: jax.tree.map(lambda a: jnp.concatenate([a[:1], a[:1]]), x)
+  T_2, _, _ = solve(twice(T_init), twice(p.points), twice(p.levels[0]), twice(p.K))
+  np.testing.assert_allclose(np.asarray(T_2), np.asarray(jnp.concatenate([T_1, T_1])), atol=1e-5)

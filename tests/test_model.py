@@ -59,7 +59,7 @@ def test_output_shapes_and_dtypes(params, views):
 def test_jit_same_bucket_does_not_recompile(params):
   images, K, _ = drs_vpt.example_inputs(TINY, batch=1, views=2, image_hw=(42, 56))
   apply = jax.jit(drs_vpt.DRSVPT(TINY).apply)
-  a, b = _batch([900], seed=0), _batch([700], seed=5)
+  a, b = _batch([900], seed=0), _batch([750], seed=5)  # both in the same caps
   assert jax.tree.map(jnp.shape, a) == jax.tree.map(jnp.shape, b)
   out_a = apply(params, images, K, a)
   out_b = apply(params, images, K, b)

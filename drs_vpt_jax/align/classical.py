@@ -28,10 +28,10 @@ half a degree) and rotation and translation trade off along a valley, so the sea
 The solve, over one frame or many frames of a rig, is `align.calibrate`; whether its result
 can be trusted, `align.classical_check`.
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
-frame constrains translation weakly, so expect little translation gain: on the three shared
-KITTI frames (benchmarks/classical_kitti.py) the rotation error falls in over 90 % of 1-2 deg /
-10-20 cm perturbations, to about 0.7 deg at the median, while the median translation error
-stays where it was.
+frame constrains translation weakly, so expect little translation gain: on the shared KITTI
+frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 73-90 % of 1-2 deg /
+10-20 cm perturbations, to about 0.6 deg at the median, three frames' together in 90 %, to
+0.4-0.6 deg, while the median translation error stays about where it was.
 
 Conventions: OpenCV camera (+x right, +y down, +z forward), T_cam_scan maps scan points into
 the camera, K at the image's resolution, poses perturbed on the left (camera frame).

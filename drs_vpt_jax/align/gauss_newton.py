@@ -4,7 +4,8 @@ Each iteration linearises at the current pose, reweights with the robust kernel 
 solves the damped normal equations and updates on the left, T <- exp(xi) T (camera frame).
 A fixed length keeps it reverse-differentiable and static-shaped; a batch element whose step
 fails (fewer than `min_points` valid points, singular or non-finite system) keeps its pose for
-the rest of the level and is flagged.
+the rest of the level and is flagged. `shared_gauss_newton` is the same iteration for F frames
+of one rig that share one correction (the classical mode's multi-frame calibration).
 """
 
 from __future__ import annotations
