@@ -57,3 +57,19 @@ def test_frames_whose_halves_disagree_are_rejected():
   verdict = classical_check.check(result, frames, config)
   assert verdict.status == "rejected", verdict.reason
   np.testing.assert_array_equal(verdict.T_cam_scan, np.stack([f.T_init for f in frames]))
+
+
+def test_frames_vote_by_a_sign_test():
+  """The frames whose own cost must fall: the fewest k of n with P(>= k | a fair coin) <= 5 %
+  (summed here from binomial coefficients), or all n where no k reaches it."""
+  from math import comb
+
+  from drs_vpt_jax.align.classical_check import votes_needed
+  tail = lambda k, n: sum(comb(n, j) for j in range(k, n + 1)) / 2**n
+  for n in range(1, 40):
+    k = votes_needed(n, 0.05)
+    if tail(n, n) > 0.05:
+      assert k == n
+    else:
+      assert tail(k, n) <= 0.05 < tail(k - 1, n)
+  assert [votes_needed(n, 0.05) for n in (3, 5, 8, 13)] == [3, 5, 7, 10]

@@ -67,9 +67,10 @@ class ClassicalConfig:
   robust: RobustKernel = RobustKernel("cauchy", 0.3)  # on r in [0, 1]
   damping: float = 1.0  # Marquardt lambda of the free parameters
   # Starts: rotations by i * spacing about the camera axes (x pitch, y yaw, z roll), |i| <=
-  # steps. Roll moves pixels least, so it is left to the local iterations.
+  # steps: 75. Roll moves pixels least, but leaving it to the local iterations (25 starts)
+  # lost 10 % of the three-frame KITTI trials (benchmarks/RESULTS.md).
   start_spacing_deg: float = 0.75
-  start_steps: tuple[int, int, int] = (2, 2, 0)
+  start_steps: tuple[int, int, int] = (2, 2, 1)
   max_points: int = 3000  # edge-point budget (padded: fixed shapes)
   neighbours: int = 8  # k of the k-NN on viewing rays
   max_neighbour_deg: float = 1.0  # farther rays are not neighbours

@@ -17,9 +17,11 @@ better than its start:
     the mean cost by cost_rise (a scale, not a calibrated covariance). When the translation's
     exceeds max_translation_sigma, as on every single KITTI frame measured (0.08-0.2 m), the
     translation is kept at the start and only the rotation is refined;
-  - agreement of independent subsets: every frame alone must agree that the result is better
-    than the start (its own cost falls): a pull that only some frames feel (a shadow edge, a
-    contour matched to the wrong image edge) is not a calibration. On the rendered rigs
+  - agreement of independent subsets: each frame alone votes whether the result is better
+    than the start (its own cost falls), and the votes must pass a one-sided sign test at
+    `sign_level` (all of 3 or 5 frames, 7 of 8, 10 of 13): a pull that only some frames feel
+    (a shadow edge, a contour matched to the wrong image edge) is not a calibration, while
+    one weak frame among many may rise by chance. On the rendered rigs
     (benchmarks/classical_kitti.py --synthetic 8) this refused the results that ended worse
     and kept those that improved; and, with `min_subset_frames` frames or more, the even and
     the odd frames are calibrated alone from the same start and their corrections must agree
@@ -55,6 +57,7 @@ class CheckConfig:
   weak_ratio: float = 1e-2  # eigenvalue / largest below this: an unconstrained direction
   cost_rise: float = 0.01  # sigma: the move that raises the mean cost (in [0, 1]) this much
   max_translation_sigma: float = 0.05  # metres; above it the translation is kept at the start
+  sign_level: float = 0.05  # the per-frame votes' sign test (all frames where it cannot reach)
   min_subset_frames: int = 8  # frames in the solve from which the halves must agree
   max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
   max_subset_m: float = 0.05  # their translation difference, where the translation is refined
@@ -153,9 +156,11 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
-  if len(frame_costs) > 1 and rose:
-    return keep(f"the cost of frame(s) {', '.join(map(str, rose))} did not fall (pooled "
-                f"{c0:.4f} -> {c1:.4f})")
+  needed = votes_needed(len(frame_costs), rules.sign_level)
+  if len(frame_costs) - len(rose) < needed:
+    return keep(f"the cost of frame(s) {', '.join(map(str, rose))} did not fall: "
+                f"{len(frame_costs) - len(rose)} of {len(frame_costs)} agree, {needed} needed "
+                f"(pooled {c0:.4f} -> {c1:.4f})")
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
     subsets = _subset_disagreement(frames, result, config)
@@ -169,6 +174,12 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
                    sigma, weak, subsets, frame_costs)
   return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}", T, c0, c1, sigma, weak,
                  subsets, frame_costs)
+
+
+def votes_needed(n: int, level: float) -> int:
+  """Frames of n whose cost must fall: the fewest k with P(>= k of n | a coin) <= level, or n."""
+  from scipy.stats import binom  # noqa: PLC0415
+  return next((k for k in range(n + 1) if binom.sf(k - 1, n, 0.5) <= level), n)
 
 
 def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.ndarray:
