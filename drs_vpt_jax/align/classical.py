@@ -29,9 +29,9 @@ The solve, over one frame or many frames of a rig, is `align.calibrate`; whether
 can be trusted, `align.classical_check`.
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
 frame constrains translation weakly, so expect little translation gain: on the shared KITTI
-frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 73-90 % of 1-2 deg /
-10-20 cm perturbations, to about 0.6 deg at the median, three frames' together in 90 %, to
-0.4-0.6 deg, while the median translation error stays about where it was.
+frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 77-87 % of 1-2 deg /
+10-20 cm perturbations, to 0.33-0.45 deg at the median, three frames' together in 95-100 %, to
+0.36-0.44 deg, while the median translation error stays about where it was.
 
 Conventions: OpenCV camera (+x right, +y down, +z forward), T_cam_scan maps scan points into
 the camera, K at the image's resolution, poses perturbed on the left (camera frame).
