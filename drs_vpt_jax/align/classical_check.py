@@ -151,8 +151,9 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
   c1, _, f1 = problem.cost(T, config)
   frame_costs = np.stack([f0, f1], 1).tolist()
-  keep = lambda reason, subsets={}: Verdict("rejected", f"rejected: {reason}; the start is kept",
-                                            T_init, c0, c1, sigma, weak, subsets, frame_costs)
+  keep = lambda reason, subsets=None: Verdict("rejected", f"rejected: {reason}; the start is "
+                                              "kept", T_init, c0, c1, sigma, weak, subsets or {},
+                                              frame_costs)
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
