@@ -203,6 +203,7 @@ def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
   record = json.load(open(out / "pose.json"))
   v = record["verdict"]
   assert v["status"] == "unconstrained" and "translation" in v["unconstrained"]
+  assert "one frame is weak evidence" in v["reason"]  # the user is told to give more frames
   assert max(v["sigma"][k] for k in ("t_x", "t_y", "t_z")) > 0.05 and v["cost_result"] < v["cost_start"]
   T, T0 = np.asarray(record["T_cam0_scan"]), np.asarray(record["T_init"])
   np.testing.assert_allclose(T[:3, 3], T0[:3, 3])
@@ -225,6 +226,7 @@ def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
   record = json.load(open(out / "pose.json"))
   # Measured: 1.48 -> 0.19 deg, "unconstrained: translation" (kept at the start), exit 0.
   assert code == 0 and record["verdict"]["status"] != "rejected"
+  assert "weak evidence" not in record["verdict"]["reason"]
   assert record["verdict"]["frames_used"] == [True] * 3 and len(record["frames"]) == 3
   poses = [np.asarray(f["T_cam0_scan"]) for f in record["frames"]]
   for f, T in zip(record["frames"], poses):

@@ -169,12 +169,16 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
         not loose and subsets["trans_m"] > rules.max_subset_m):
       return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                   f"{subsets['trans_m']:.3f} m", subsets)
+  # One frame has no other frame to vote: its results were worse than the start in 17-21 % of
+  # the accepted KITTI trials, against 0 of 35 for three frames (benchmarks/RESULTS.md).
+  caveat = ("; one frame is weak evidence: calibrate several frames of the rig together"
+            if len(frame_costs) == 1 else "")
   if weak:
     return Verdict("unconstrained", f"unconstrained: {', '.join(weak)} (the edges hardly "
-                   f"constrain it: kept at the start); cost {c0:.4f} -> {c1:.4f}", T, c0, c1,
-                   sigma, weak, subsets, frame_costs)
-  return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}", T, c0, c1, sigma, weak,
-                 subsets, frame_costs)
+                   f"constrain it: kept at the start); cost {c0:.4f} -> {c1:.4f}{caveat}", T,
+                   c0, c1, sigma, weak, subsets, frame_costs)
+  return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}{caveat}", T, c0, c1, sigma,
+                 weak, subsets, frame_costs)
 
 
 def votes_needed(n: int, level: float) -> int:
