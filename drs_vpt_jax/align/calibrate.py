@@ -117,7 +117,7 @@ def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
 
 
 def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
-             ) -> tuple[np.ndarray, list[PyramidLevel]]:
+            ) -> tuple[np.ndarray, list[PyramidLevel]]:
   """Points [F, max_points, 3] (padding: zero weight, in front of the camera) and the levels."""
   n = config.max_points
   P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
