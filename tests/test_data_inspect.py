@@ -33,6 +33,7 @@ def _spires(root):
 # kind -> writer(root) -> (the reader's root, --option values)
 WRITERS = {
     "kitti_object": lambda root: (os.path.join(REAL, "kitti_object"), []),
+    "kitti_raw": lambda root: (test_data_kitti.write_raw_day(root), []),
     "kitti_odometry": lambda root: (test_data_kitti._odometry_fixture(str(root)) and str(root),
                                     ['sequences=["00"]']),
     "nuscenes": lambda root: (test_data_nuscenes.build(root)["root"], []),

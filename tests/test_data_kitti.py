@@ -1,5 +1,5 @@
-"""KITTI readers on the shared real frames (object layout) and on an odometry-layout sequence
-written from them."""
+"""KITTI readers on the shared real frames (object layout), and on an odometry-layout sequence
+and a raw-release day written from them."""
 
 import os
 import shutil
@@ -11,6 +11,8 @@ from drs_vpt_jax.data import kitti
 from drs_vpt_jax.data.sample import BadSample
 
 REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
+MORE = os.path.join(os.path.dirname(REAL), "kitti_object_more")
+DRIVE = "2011_09_26_drive_0001_sync"
 
 
 def _project(T, K, points):
@@ -114,3 +116,48 @@ def test_calibration_of_both_layouts_agrees(tmp_path):
     np.testing.assert_allclose(T_odo, T_obj, atol=1e-9)  # the file holds 13 digits
   with pytest.raises(kitti.BadSample, match="P5"):
     kitti.read_calibration(os.path.join(REAL, "training", "calib", "000000.txt"), 5)
+
+
+def write_raw_day(root) -> str:
+  """A raw-release day in its layout (calib_cam_to_cam.txt, calib_velo_to_cam.txt with their
+  calib_time lines, DRIVE/{image_02,velodyne_points}/data/NNNNNNNNNN.*) from the three
+  kitti_object_more frames, which share the day's calibration. Returns the day's folder."""
+  day = os.path.join(root, "2011_09_26")
+  for sub in ("image_02", "velodyne_points"):
+    os.makedirs(os.path.join(day, DRIVE, sub, "data"))
+  for k, frame in enumerate(("000003", "000004", "000005")):
+    shutil.copy(os.path.join(MORE, "training", "image_2", frame + ".png"),
+                os.path.join(day, DRIVE, "image_02", "data", f"{k:010d}.png"))
+    shutil.copy(os.path.join(MORE, "training", "velodyne", frame + ".bin"),
+                os.path.join(day, DRIVE, "velodyne_points", "data", f"{k:010d}.bin"))
+  raw = kitti.read_key_values(os.path.join(MORE, "training", "calib", "000003.txt"), "test")
+  line = lambda key, values: f"{key}: " + " ".join(f"{v:.12e}" for v in np.ravel(values)) + "\n"
+  with open(os.path.join(day, "calib_cam_to_cam.txt"), "w") as fh:
+    fh.write("calib_time: 09-Jan-2012 13:57:47\n" + line("corner_dist", [9.95e-02]))
+    for c in range(4):
+      fh.write(line(f"S_0{c}", [1392, 512]) + line(f"R_rect_0{c}", raw["R0_rect"])
+               + line(f"P_rect_0{c}", raw[f"P{c}"]))
+  Tr = raw["Tr_velo_to_cam"].reshape(3, 4)
+  with open(os.path.join(day, "calib_velo_to_cam.txt"), "w") as fh:
+    fh.write("calib_time: 15-Mar-2012 11:37:16\n" + line("R", Tr[:, :3]) + line("T", Tr[:, 3])
+             + line("delta_f", [0, 0]) + line("delta_c", [0, 0]))
+  return day
+
+
+def test_raw_day_gives_the_object_layouts_pairs(tmp_path):
+  raw = kitti.KittiRaw(write_raw_day(tmp_path))
+  obj = kitti.KittiObject(MORE)
+  assert len(raw) == 3 and {raw.group(i) for i in range(3)} == {DRIVE}
+  for i in range(3):
+    a, b = raw[i], obj[i]
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_allclose(a.intrinsics, b.intrinsics, rtol=1e-12)
+    np.testing.assert_allclose(a.T_cam0_scan, b.T_cam0_scan, atol=1e-12)
+    assert a.scene == DRIVE and a.frames == (f"image_02/{i:010d}",)
+  with pytest.raises(BadSample, match="no drive folder"):
+    kitti.KittiRaw(str(tmp_path / "2011_09_26"), drives=("2011_09_26_drive_0002_sync",))
+  os.remove(tmp_path / "2011_09_26" / "calib_velo_to_cam.txt")
+  with pytest.raises(BadSample, match="calib_velo_to_cam"):
+    kitti.KittiRaw(str(tmp_path / "2011_09_26"))
+

@@ -233,13 +233,17 @@ def read_matrix(path: str, dataset: str, shape: tuple[int, int] = (4, 4)) -> np.
   return values
 
 
-def read_key_values(path: str, dataset: str) -> dict[str, np.ndarray]:
-  """'KEY: v1 v2 ...' lines (KITTI calib files) -> {KEY: float64 values}."""
+def read_key_values(path: str, dataset: str, text_keys: tuple[str, ...] = ()
+                    ) -> dict[str, np.ndarray]:
+  """'KEY: v1 v2 ...' lines (KITTI calib files) -> {KEY: float64 values}; `text_keys` (e.g. the
+  raw release's calib_time) are skipped."""
   out = {}
   for line in open(need(path, dataset)):
     if ":" not in line:
       continue
     key, values = line.split(":", 1)
+    if key.strip() in text_keys:
+      continue
     try:
       out[key.strip()] = np.array(values.split(), np.float64)
     except ValueError as e:

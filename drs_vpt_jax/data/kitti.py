@@ -1,5 +1,5 @@
-"""KITTI camera-LiDAR pairs, in the odometry layout (the wide-baseline benchmark) and the object
-layout (the shared real frames).
+"""KITTI camera-LiDAR pairs, in the odometry layout (the wide-baseline benchmark), the object
+layout (the shared real frames) and the raw release's drives (what a calibration runs on).
 
 Odometry: ROOT/sequences/NN/{image_2,image_3,velodyne}/NNNNNN.{png,bin}, ROOT/sequences/NN/
 calib.txt with P0..P3 (3x4) and Tr (3x4: Velodyne -> rectified cam0), ROOT/poses/NN.txt (one
@@ -7,10 +7,14 @@ calib.txt with P0..P3 (3x4) and Tr (3x4: Velodyne -> rectified cam0), ROOT/poses
 (P2 with image_2, P3 with image_3), as the benchmark uses both (eval_protocols.md 2.1).
 Object: ROOT/training/{image_2,velodyne,calib}/NNNNNN.*, calib with P0..P3, R0_rect (3x3),
 Tr_velo_to_cam (3x4); the pair is P2 with image_2.
+Raw: DATE/calib_cam_to_cam.txt (P_rect_0c 3x4, R_rect_00 3x3), DATE/calib_velo_to_cam.txt (R 3x3,
+T 3), DATE/DATE_drive_NNNN_sync/{image_0c,velodyne_points}/data/NNNNNNNNNN.{png,bin}: the
+object layout's P2, R0_rect and Tr_velo_to_cam under other names, one calibration per day.
 
 A rectified projection P_c = K_c [I | b_c] (K_c = P_c[:, :3]) says camera c sits at -b_c in the
 rectified cam0 frame: T_camc_cam0 = [I | b_c], b_c = K_c^-1 P_c[:, 3]. So
-  odometry: T_cam_scan = T_camc_cam0 @ Tr;  object: T_cam_scan = T_camc_cam0 @ R0_rect @ Tr_velo_to_cam.
+  odometry: T_cam_scan = T_camc_cam0 @ Tr;  object and raw: T_cam_scan = T_camc_cam0 @ R0_rect @
+  Tr_velo_to_cam.
 The scan is the full 360-degree sweep in the Velodyne frame (no frustum or range crop).
 """
 
@@ -42,7 +46,8 @@ def _homogeneous(m: np.ndarray) -> np.ndarray:
 
 
 def _calib(path: str, keys: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
-  values = read_key_values(path, DATASET)
+  """The matrices `keys` (name -> shape) of a calib file, or BadSample naming the missing one."""
+  values = read_key_values(path, DATASET, text_keys=("calib_time",))
   out = {}
   for key, shape in keys.items():
     if key not in values or values[key].size != shape[0] * shape[1]:
@@ -148,3 +153,48 @@ class KittiObject:
     return _pair(os.path.join(self.base, "image_2", frame + ".png"),
                  os.path.join(self.base, "velodyne", frame + ".bin"), K, T_cam_scan,
                  "object", f"image_2/{frame}")
+
+
+class KittiRaw:
+  """Random-access source of a raw-release day's (image_0<camera>, velodyne_points) pairs.
+
+  root: the day's folder (holding calib_cam_to_cam.txt and calib_velo_to_cam.txt); drives:
+  its `*_drive_*_sync` folders to read (default all). The pairs of one drive share the day's
+  calibration: a rig's frames for `register --mode classical --source kitti_raw`.
+  """
+
+  def __init__(self, root: str, drives: tuple[str, ...] | None = None, camera: int = 2):
+    self.root, self.camera = root, camera
+    cam = _calib(os.path.join(root, "calib_cam_to_cam.txt"),
+                    {f"P_rect_0{camera}": (3, 4), "R_rect_00": (3, 3)})
+    velo = _calib(os.path.join(root, "calib_velo_to_cam.txt"), {"R": (3, 3), "T": (3, 1)})
+    self.K, T_camc_cam0 = rectified_camera(cam[f"P_rect_0{camera}"])
+    self.T_cam_scan = (T_camc_cam0 @ _homogeneous(cam["R_rect_00"])
+                       @ _homogeneous(np.hstack([velo["R"], velo["T"]])))
+    found = sorted(d for d in os.listdir(root) if "_drive_" in d and
+                   os.path.isdir(os.path.join(root, d)))
+    drives = tuple(drives) if drives is not None else tuple(found)
+    if not drives or set(drives) - set(found):
+      raise BadSample(f"{DATASET}: no drive folder {sorted(set(drives) - set(found)) or ''} "
+                      f"under {root} (found {found})")
+    self.index = []
+    for drive in drives:
+      velodyne = os.path.join(root, drive, "velodyne_points", "data")
+      if not os.path.isdir(velodyne):
+        raise BadSample(f"{DATASET}: missing folder {velodyne}")
+      self.index += [(drive, f[:-4]) for f in sorted(os.listdir(velodyne)) if f.endswith(".bin")]
+
+  def __len__(self) -> int:
+    return len(self.index)
+
+  def __getitem__(self, i: int) -> Sample:
+    drive, frame = self.index[i]
+    base = os.path.join(self.root, drive)
+    return _pair(os.path.join(base, f"image_0{self.camera}", "data", frame + ".png"),
+                 os.path.join(base, "velodyne_points", "data", frame + ".bin"), self.K,
+                 self.T_cam_scan, drive, f"image_0{self.camera}/{frame}")
+
+  def group(self, i: int) -> str:
+    """Item i's drive (its frames share one calibration)."""
+    return self.index[i][0]
+

@@ -3,6 +3,7 @@
   synthetic      SyntheticScenes(SyntheticConfig(**scenes), split, size)
   kitti_odometry KittiOdometry(root, sequences, cameras)
   kitti_object   KittiObject(root, split)
+  kitti_raw      KittiRaw(root, drives, camera): a raw-release day folder and its drives
   nuscenes       NuScenes(root, version, ...)
   argoverse2     Argoverse2(root, logs, cameras, max_gap_ms, scan_frame, motion_compensate)
   pandaset       PandaSet(root, sequences, cameras, lidar, max_gap_ms)
@@ -70,6 +71,7 @@ KINDS = {
     "synthetic": _synthetic,
     "kitti_odometry": _sequences(kitti.KittiOdometry, "kitti_odometry"),
     "kitti_object": kitti.KittiObject,
+    "kitti_raw": kitti.KittiRaw,
     "nuscenes": _sequences(nuscenes.NuScenes, "nuscenes"),
     "argoverse2": _sequences(argoverse2.Argoverse2, "argoverse2"),
     "pandaset": _sequences(pandaset.PandaSet, "pandaset"),
