@@ -203,9 +203,9 @@ def source_frames(args) -> list:
   return [source[i] for i in indices]
 
 
-def run_classical(frames: list) -> tuple[Result, list, object]:
-  """Calibrate the frames jointly and check the result: (frame 0's Result for the pictures,
-  the frames' results [F] for the overlays, the calibration)."""
+def run_classical(frames: list) -> tuple[list, int]:
+  """Calibrate the frames jointly and check the result: (each frame's Result, the frame whose
+  pictures are drawn: the first one used; only it carries the feature maps)."""
   from drs_vpt_jax.align import calibrate, classical, classical_check  # noqa: PLC0415
   config = classical.ClassicalConfig()
   c = calibrate.calibrate(frames, config)
@@ -216,21 +216,23 @@ def run_classical(frames: list) -> tuple[Result, list, object]:
                      "least one frame (a scan with few depth discontinuities, or one that barely "
                      "overlaps the image)")
   v = classical_check.check(c, frames, config)
-  verdict = {"status": v.status, "reason": v.reason, "cost_start": v.cost_start,
-             "cost_result": v.cost_result, "sigma": v.sigma, "unconstrained": list(v.weak),
-             "subsets": v.subsets, "frames_used": c.used.tolist(), "frame_costs": v.frame_costs}
-  results = []
-  for k, (f, e) in enumerate(zip(frames, c.edges)):
-    h, w = f.image.shape[:2]
-    maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1]]
-            for m in e.image_features]
-    # An edge point's target value on the chamfer map is 0 (on an edge).
-    targets = [np.zeros((len(e.points), 1), np.float32) for _ in maps]
-    confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
-        "edge map (full resolution)": classical.edge_strength(classical.grayscale(f.image), 1.0)}
-    results.append(Result(f.image, f.K, e.points, f.T_init, v.T_cam_scan[k], c.T_stages[:, k],
-                          v.status == "rejected", maps, targets, confidences, verdict))
-  return results[0], results, c
+  verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
+      "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
+  shown = int(np.argmax(c.used))
+  results = [Result(f.image, f.K, e.points, f.T_init, v.T_cam_scan[k], c.T_stages[:, k],
+                    v.status == "rejected", [], [], {}, verdict)
+             for k, (f, e) in enumerate(zip(frames, c.edges))]
+  f, e = frames[shown], c.edges[shown]
+  h, w = f.image.shape[:2]
+  maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1]]
+          for m in e.image_features]
+  # An edge point's target value on the chamfer map is 0 (on an edge).
+  targets = [np.zeros((len(e.points), 1), np.float32) for _ in maps]
+  confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
+      "edge map (full resolution)": classical.edge_strength(classical.grayscale(f.image), 1.0)}
+  results[shown] = results[shown]._replace(image_features=maps, point_features=targets,
+                                           confidences=confidences)
+  return results, shown
 
 
 def check_in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
@@ -387,8 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     if args.mode == "classical":
       frames, refs = classical_frames(args)
-      result, per_frame, calibration = run_classical(frames)
-      shown = int(np.argmax(calibration.used))  # the full pictures: the first frame used
+      per_frame, shown = run_classical(frames)
       result, T_ref = per_frame[shown], refs[shown]
     else:
       images, intrinsics, scan, T_ref = load_inputs(args)

@@ -80,17 +80,22 @@ def frame_edges(frame: Frame, canvas: tuple[int, int], config: ClassicalConfig) 
   return FrameEdges(feats, pix_w, sel, w, jump)
 
 
-def pooled_cost(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
-                config: ClassicalConfig) -> jax.Array:
-  """Mean robust cost over all frames' weighted edge points, T [F, 4, 4], level [F, ...];
-  points out of view count as residual 1."""
+def frame_costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+                config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
+  """Per frame, the summed robust cost of the weighted edge points and their summed weight
+  ([F] each), T [F, 4, 4], level [F, ...], K [F, 3, 3] of the level; points out of view count
+  as residual 1."""
   def sums(T, P, f, w, K):
     uv, valid = geo.project(geo.transform(T, P), K, f.shape[:2], config.border)
     r = jnp.where(valid, geo.bilinear_sample(f, uv)[0][:, 0], 1.0)
     return jnp.sum(w * config.robust(r * r)[0]), jnp.sum(w)
 
-  cost, weight = jax.vmap(sums)(T, points, level.image_features, level.point_weights, K)
-  return jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9)
+  return jax.vmap(sums)(T, points, level.image_features, level.point_weights, K)
+
+
+def level_intrinsics_of(K: jax.Array, canvas: tuple[int, int], level: PyramidLevel) -> jax.Array:
+  """K [F, 3, 3] of a level whose maps cover the canvas."""
+  return level_intrinsics(K, canvas, level.image_features.shape[1:3])
 
 
 @functools.lru_cache(maxsize=8)
@@ -101,17 +106,18 @@ def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
   damping = [jnp.asarray(np.where(FREE[free], config.damping, FROZEN), jnp.float32)
              for _, free in config.stages]
   last = config.stages[-1][0]
-  K_of = lambda K, level: level_intrinsics(K, canvas, level.image_features.shape[1:3])
 
   def one(T, P, levels, K):
     stages, failed = [], jnp.zeros((), bool)
     for (i, _), lam in zip(config.stages, damping):
-      T, failed_i, _ = shared_gauss_newton(T, P, levels[i], K_of(K, levels[i]), lam,
+      T, failed_i, _ = shared_gauss_newton(T, P, levels[i],
+                                           level_intrinsics_of(K, canvas, levels[i]), lam,
                                            align_config)
       stages.append(T)
       failed = failed | failed_i
-    return jnp.stack(stages), failed, pooled_cost(T, P, levels[last], K_of(K, levels[last]),
-                                                  config)
+    cost, weight = frame_costs(T, P, levels[last], level_intrinsics_of(K, canvas, levels[last]),
+                               config)
+    return jnp.stack(stages), failed, jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9)
 
   return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
 

@@ -6,7 +6,8 @@ better than its start:
     same edge points and weights), must fall below the cost at the start by `min_decrease`
     (relative); a start the tool cannot improve is rejected and returned unchanged;
   - the Gauss-Newton Hessian of that cost at the result, sum_f J_f^T W_f J_f over the 6-DoF left
-    twist of the camera (W: the point weights times the robust kernel's IRLS weights), says
+    twist of the camera (the solver's own normal equations: W the point and pixel weights times
+    the robust kernel's IRLS weights), says
     which directions the edges constrain. Rotations are scaled by the median depth of the edge
     points (a rotation moves points by about depth x angle), so the eigenvalues compare; a
     direction whose eigenvalue is below `weak_ratio` x the largest is reported
@@ -44,8 +45,8 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import calibrate
 from drs_vpt_jax.align.calibrate import Calibration, Frame
 from drs_vpt_jax.align.classical import ClassicalConfig
-from drs_vpt_jax.align.gauss_newton import PyramidLevel
-from drs_vpt_jax.align.refine import level_intrinsics
+from drs_vpt_jax.align.gauss_newton import PyramidLevel, accumulate_normal_equations, batched
+from drs_vpt_jax.evaluation.metrics import geodesic_deg
 
 AXES = ("t_x", "t_y", "t_z (along the optical axis)", "r_x (pitch)", "r_y (yaw)",
         "r_z (roll, about the optical axis)")
@@ -75,32 +76,24 @@ class Verdict(NamedTuple):
   frame_costs: list  # per used frame [cost at the start, at the result]
 
 
-def _residuals(xi: jax.Array, T: jax.Array, points: jax.Array, fmap: jax.Array, K: jax.Array,
-               border: float) -> jax.Array:
-  """[M] chamfer values of one frame's points under exp(xi) T (1 where out of view)."""
-  h, w = fmap.shape[:2]
-  uv, valid = geo.project(geo.transform(geo.compose(geo.se3_exp(xi), T), points), K, (h, w),
-                          border)
-  return jnp.where(valid, geo.bilinear_sample(fmap, uv)[0][:, 0], 1.0)
+@functools.partial(jax.jit, static_argnums=4)
+def _costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+           config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
+  """(pooled mean cost, each frame's mean cost [F]): T [F, 4, 4], points [F, N, 3], level
+  [F, ...], K [F, 3, 3] of the level (`calibrate.frame_costs`)."""
+  cost, weight = calibrate.frame_costs(T, points, level, K, config)
+  return jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9), cost / jnp.maximum(weight, 1e-9)
 
 
 @functools.partial(jax.jit, static_argnums=4)
-def _sums(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
-          config: ClassicalConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
-  """(mean robust cost, Gauss-Newton Hessian [6, 6] of it over the shared left twist), pooled
-  over frames, and each frame's mean cost [F]: T [F, 4, 4], points [F, N, 3], level [F, ...],
-  K [F, 3, 3] of the level."""
-  xi0 = jnp.zeros(6, jnp.float32)
-
-  def frame(T, P, fmap, w, K):
-    r = _residuals(xi0, T, P, fmap, K, config.border)
-    J = jax.jacfwd(_residuals)(xi0, T, P, fmap, K, config.border)  # [N, 6]
-    rho, irls = config.robust(r * r)
-    return jnp.sum(w * rho), jnp.sum(w), (J * (w * irls)[:, None]).T @ J
-
-  cost, weight, H = jax.vmap(frame)(T, points, level.image_features, level.point_weights, K)
-  total = jnp.maximum(jnp.sum(weight), 1e-9)
-  return jnp.sum(cost) / total, jnp.sum(H, 0) / total, cost / jnp.maximum(weight, 1e-9)
+def _hessian(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
+             config: ClassicalConfig) -> jax.Array:
+  """Gauss-Newton Hessian [6, 6] of the pooled mean cost over the shared left twist: the
+  solver's own IRLS normal equations, summed over frames, over the summed point weight."""
+  align_config = config.align_config()
+  ne = batched(lambda args: accumulate_normal_equations(*args, align_config),
+               (T, points, level, K), align_config)
+  return jnp.sum(ne.H, 0) / jnp.maximum(jnp.sum(level.point_weights), 1e-9)
 
 
 class _Problem(NamedTuple):
@@ -110,12 +103,16 @@ class _Problem(NamedTuple):
   level: PyramidLevel
   K: jax.Array  # [F_used, 3, 3] of the level
 
-  def cost(self, T: np.ndarray, config: ClassicalConfig
-           ) -> tuple[float, np.ndarray, np.ndarray]:
-    """(pooled mean cost, Hessian [6, 6], each used frame's mean cost) under T [F, 4, 4]."""
-    c, H, per_frame = _sums(jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points),
-                            self.level, self.K, config)
-    return float(c), np.asarray(H, np.float64), np.asarray(per_frame, np.float64)
+  def _args(self, T: np.ndarray) -> tuple:
+    return jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points), self.level, self.K
+
+  def cost(self, T: np.ndarray, config: ClassicalConfig) -> tuple[float, np.ndarray]:
+    """(pooled mean cost, each used frame's mean cost) under T [F, 4, 4]."""
+    c, per_frame = _costs(*self._args(T), config)
+    return float(c), np.asarray(per_frame, np.float64)
+
+  def hessian(self, T: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    return np.asarray(_hessian(*self._args(T), config), np.float64)
 
   def median_depth(self, T: np.ndarray) -> float:
     """Of the weighted edge points in their cameras under T [F, 4, 4]."""
@@ -129,8 +126,8 @@ def _problem(result: Calibration, frames: Sequence[Frame], config: ClassicalConf
   points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
   level = levels[config.stages[-1][0]]
   K = np.stack([np.asarray(frames[k].K, np.float32) for k in kept])
-  K_level = level_intrinsics(jnp.asarray(K), result.canvas, level.image_features.shape[1:3])
-  return _Problem(result.used, points, level, K_level)
+  return _Problem(result.used, points, level,
+                  calibrate.level_intrinsics_of(jnp.asarray(K), result.canvas, level))
 
 
 def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig(),
@@ -141,15 +138,15 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
                    "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
   problem = _problem(result, frames, config)
-  c0, _, f0 = problem.cost(T_init, config)
-  _, H, _ = problem.cost(result.T_cam_scan, config)
+  c0, f0 = problem.cost(T_init, config)
+  H = problem.hessian(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
   loose = max(sigma["t_x"], sigma["t_y"], sigma["t_z"]) > rules.max_translation_sigma
   if loose:  # the edges do not pin the translation: the rotation alone is refined
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
-  c1, _, f1 = problem.cost(T, config)
+  c1, f1 = problem.cost(T, config)
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason, subsets=None: Verdict("rejected", f"rejected: {reason}; the start is "
                                               "kept", T_init, c0, c1, sigma, weak, subsets or {},
@@ -202,8 +199,8 @@ def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: C
   D = [calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
                        result.canvas, config).correction for half in (kept[0::2], kept[1::2])]
   delta = D[0] @ np.linalg.inv(D[1])
-  angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
-  return {"rot_deg": float(angle), "trans_m": float(np.linalg.norm(delta[:3, 3]))}
+  return {"rot_deg": float(geodesic_deg(delta[:3, :3])),
+          "trans_m": float(np.linalg.norm(delta[:3, 3]))}
 
 
 def _scale(depth: float) -> np.ndarray:

@@ -117,6 +117,11 @@ def _summed_blocks(T: Array, points: Array, level: PyramidLevel, K: Array, chunk
   return jax.lax.scan(add, zero, xs)[0]
 
 
+def batched(f, xs, config: AlignConfig):
+  """f over the leading axis of every leaf of xs, by lax.map or vmap (`config.batch_mode`)."""
+  return jax.lax.map(f, xs) if config.batch_mode == "map" else jax.vmap(f)(xs)
+
+
 def _damped(ne: NormalEquations, damping: Array, config: AlignConfig
             ) -> tuple[Array, Array, NormalEquations]:
   xi, ok = damped_step(ne.H, ne.g, damping, config.rcond)
@@ -169,10 +174,9 @@ def shared_gauss_newton(T_init: Array, points: Array, level: PyramidLevel, K: Ar
   chunk = config.points_per_chunk(points.shape[1])
   points, level = jax.vmap(lambda p, l: pad_points(p, l, chunk))(points, level)
   frame = lambda args: accumulate_normal_equations(*args, config)
-  per_frame = jax.lax.map if config.batch_mode == "map" else lambda f, xs: jax.vmap(f)(xs)
 
   def step(T):
-    ne = per_frame(frame, (T, points, level, K))
+    ne = batched(frame, (T, points, level, K), config)
     return _damped(jax.tree.map(lambda x: jnp.sum(x, 0), ne), damping, config)
 
   return _iterate(step, T_init, config)

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import AlignConfig, LevelTrace, PyramidLevel, gauss_newton
+from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel, batched,
+                                            gauss_newton)
 
 Array = jax.Array
 
@@ -57,10 +58,7 @@ def _l2_normalize(x: Array, eps: float = 1e-6) -> Array:
 def _solve_batch(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
                  config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
   """`gauss_newton` for every batch element, by lax.map or vmap (`AlignConfig.batch_mode`)."""
-  one = lambda args: gauss_newton(*args, damping, config)
-  if config.batch_mode == "map":
-    return jax.lax.map(one, (T, points, level, K))
-  return jax.vmap(lambda *args: one(args))(T, points, level, K)
+  return batched(lambda args: gauss_newton(*args, damping, config), (T, points, level, K), config)
 
 
 def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Array,

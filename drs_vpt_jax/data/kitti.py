@@ -56,18 +56,23 @@ def _calib(path: str, keys: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]
   return out
 
 
+def _object_calibration(P: np.ndarray, R0_rect: np.ndarray, Tr_velo_to_cam: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+  """(K, T_cam_scan) of camera P from the object (and raw) layout's three matrices."""
+  K, T_camc_cam0 = rectified_camera(P)
+  return K, T_camc_cam0 @ _homogeneous(R0_rect) @ _homogeneous(Tr_velo_to_cam)
+
+
 def read_calibration(path: str, camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
   """(K [3, 3], T_cam_scan [4, 4]) of camera `camera` from a calib file of either layout
   (object: P0..P3, R0_rect, Tr_velo_to_cam; odometry: P0..P3, Tr)."""
   values = read_key_values(path, DATASET)
   if "Tr_velo_to_cam" in values:
     c = _calib(path, {f"P{camera}": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)})
-    T_cam0rect_scan = _homogeneous(c["R0_rect"]) @ _homogeneous(c["Tr_velo_to_cam"])
-  else:
-    c = _calib(path, {f"P{camera}": (3, 4), "Tr": (3, 4)})
-    T_cam0rect_scan = _homogeneous(c["Tr"])
+    return _object_calibration(c[f"P{camera}"], c["R0_rect"], c["Tr_velo_to_cam"])
+  c = _calib(path, {f"P{camera}": (3, 4), "Tr": (3, 4)})
   K, T_camc_cam0 = rectified_camera(c[f"P{camera}"])
-  return K, T_camc_cam0 @ T_cam0rect_scan
+  return K, T_camc_cam0 @ _homogeneous(c["Tr"])
 
 
 def _pair(image_path: str, scan_path: str, K: np.ndarray, T_cam_scan: np.ndarray,
@@ -168,9 +173,8 @@ class KittiRaw:
     cam = _calib(os.path.join(root, "calib_cam_to_cam.txt"),
                     {f"P_rect_0{camera}": (3, 4), "R_rect_00": (3, 3)})
     velo = _calib(os.path.join(root, "calib_velo_to_cam.txt"), {"R": (3, 3), "T": (3, 1)})
-    self.K, T_camc_cam0 = rectified_camera(cam[f"P_rect_0{camera}"])
-    self.T_cam_scan = (T_camc_cam0 @ _homogeneous(cam["R_rect_00"])
-                       @ _homogeneous(np.hstack([velo["R"], velo["T"]])))
+    self.K, self.T_cam_scan = _object_calibration(cam[f"P_rect_0{camera}"], cam["R_rect_00"],
+                                                  np.hstack([velo["R"], velo["T"]]))
     found = sorted(d for d in os.listdir(root) if "_drive_" in d and
                    os.path.isdir(os.path.join(root, d)))
     drives = tuple(drives) if drives is not None else tuple(found)
