@@ -36,11 +36,13 @@ class SfMModel:
     for i in ids:
       cam = rec.images[i].camera
       self.models.append(cam.model.name)
-      self.params.append(np.asarray(cam.params, np.float64))
+      # Copies: np.asarray of pycolmap's float64 params is a view into the Reconstruction,
+      # which is freed when this returns (a clean-clone run read garbage and NaN from it).
+      self.params.append(np.array(cam.params, np.float64, copy=True))
       if pinhole_only and cam.model.name != "PINHOLE":
         raise BadSample(f"{dataset}: {path}: image {rec.images[i].name} has a {cam.model.name} "
                         "camera; the undistorted (PINHOLE) model is expected")
-      self.K.append(np.asarray(cam.calibration_matrix(), np.float64))
+      self.K.append(np.array(cam.calibration_matrix(), np.float64, copy=True))
       self.hw.append((int(cam.height), int(cam.width)))
       T = np.eye(4)
       T[:3] = np.asarray(rec.images[i].cam_from_world().matrix(), np.float64)
