@@ -31,7 +31,6 @@ def main():
   args = parser.parse_args()
 
   import jax
-  import jax.numpy as jnp
   from ml_collections import config_flags  # noqa: F401 (for the config file's imports)
   import importlib.util
 
@@ -62,8 +61,7 @@ def main():
   batches = [parallel.global_batch(next(it), mesh) for _ in range(args.steps + 1)]
   params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
   tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.key(1))}
+  state = train.make_state(params, tx, jax.random.key(1))
   step = jax.jit(train.make_train_step(model, tx, schedules["default"], loss_config),
                  donate_argnums=0)
   start = time.perf_counter()

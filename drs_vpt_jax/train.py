@@ -285,9 +285,12 @@ def compile_step(step_fn, state: dict, batch: dict, cfg):
 
 
 def make_state(params: Any, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
-  """The train state: step, params, optimizer state and the step's RNG key data."""
-  return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": tx.init(params),
-          "rng": jax.random.key_data(rng)}
+  """The train state: step, params, optimizer state and the step's RNG key data.
+
+  The optimizer state is built by one jitted program: eagerly, each of its zero moments is a
+  program of its own (hundreds of compiles, about 10 s of a tiny run's start on a CPU)."""
+  return {"step": jnp.zeros((), jnp.int32), "params": params,
+          "opt_state": jax.jit(tx.init)(params), "rng": jax.random.key_data(rng)}
 
 
 def state_shardings(state: dict, tx: optax.GradientTransformation, mesh,

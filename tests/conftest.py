@@ -38,6 +38,7 @@ def _tiny_checkpoint(workdir: str) -> str:
   import grain
   import jax.numpy as jnp
 
+  from drs_vpt_jax import train
   from drs_vpt_jax.checkpoint import Checkpointer
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
@@ -54,8 +55,7 @@ def _tiny_checkpoint(workdir: str) -> str:
     head[name] = {"kernel": jnp.zeros_like(head[name]["kernel"]), "bias": jnp.asarray(bias)}
   params["scale_head"]["output_proj"]["bias"] = jnp.zeros((1,))
   tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-  state = {"step": jnp.ones((), jnp.int32), "params": params, "opt_state": tx.init(params),
-           "rng": jax.random.key_data(jax.random.key(1))}
+  state = train.make_state(params, tx, jax.random.key(1)) | {"step": jnp.ones((), jnp.int32)}
   ckpt = Checkpointer(workdir, async_save=False)
   ckpt.save(1, state, iter(grain.MapDataset.range(4).to_iter_dataset()),
             json.loads(cfg.to_json()))

@@ -4,6 +4,7 @@ import os
 import sys
 
 import jax
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -21,15 +22,19 @@ def small_config(batch_size: int = 2):
   return cfg, drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
 
 
-def small_batch(cfg, model_config, shard_index=None, shard_count=None):
-  """The first training batch (NumPy) of a host's data shard (default this process's)."""
+def hosts_batch(cfg, model_config, shards) -> dict:
+  """The first training batches (NumPy) of the given hosts' data shards out of two,
+  concatenated: what a data-parallel step over those hosts sees as its global batch."""
   from drs_vpt_jax import train
-  data, _ = train.build_pipelines(cfg, model_config, shard_index, shard_count)
-  return next(iter(data))
+  batches = []
+  for k in shards:
+    data, _ = train.build_pipelines(cfg, model_config, k, 2)
+    batches.append(next(iter(data)))
+  return jax.tree.map(lambda *x: np.concatenate(x), *batches)
 
 
 def small_setup(batch_size: int = 2):
-  """(config, model config, first batch, fresh train state, un-jitted train step)."""
+  """(config, model config, fresh train state, un-jitted train step)."""
   from drs_vpt_jax import losses, train
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
@@ -40,28 +45,28 @@ def small_setup(batch_size: int = 2):
   state = train.make_state(params, tx, jax.random.key(1))
   step = train.make_train_step(drs_vpt.DRSVPT(model_config), tx, schedules["default"],
                                losses.LossConfig())
-  return cfg, model_config, small_batch(cfg, model_config), state, step
+  return cfg, model_config, state, step
 
 
-def two_host_step(state, step, cfg, model_config) -> dict:
-  """The train step on a data=2 mesh of the first two devices, its global batch the first
-  sample of each of two hosts' data shards (each process reads its own shard; one process with
-  both devices reads both): {processes, devices, loss, params: per-leaf sums of |param|}."""
-  import numpy as np
+def summary(loss, grad_norm, params) -> dict:
+  """What the processes compare: the loss, the gradient norm and per-leaf sums of |param|."""
+  leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(params)]
+  return {"loss": float(loss.addressable_data(0)),
+          "grad_norm": float(grad_norm.addressable_data(0)),
+          "params": [float(np.abs(x).sum()) for x in leaves]}
+
+
+def two_process_step(state, step, cfg, model_config) -> dict:
+  """The train step on a data=2 mesh of one device in each of two processes, each reading its
+  own data shard: {processes, devices} and the summary of the new state."""
   from jax.sharding import NamedSharding, PartitionSpec as P
   from drs_vpt_jax import parallel
-  two = jax.process_count() == 2
-  shards = [jax.process_index()] if two else [0, 1]
-  halves = [small_batch(cfg, model_config, k, 2) for k in shards]
-  batch = jax.tree.map(lambda *x: np.concatenate(x), *halves)
-  mesh = parallel.make_mesh(data=2, devices=jax.devices()[:2])
-  if two:
-    parallel.barrier("batch_ready")
+  batch = hosts_batch(cfg, model_config, [jax.process_index()])
+  mesh = parallel.make_mesh(data=2)
+  parallel.barrier("batch_ready")
   replicated = NamedSharding(mesh, P())
   with jax.set_mesh(mesh):  # traced as train.py does
     new, metrics = jax.jit(step, out_shardings=(replicated, replicated))(
         jax.device_put(state, replicated), parallel.global_batch(batch, mesh))
-  leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(new["params"])]
-  return {"processes": jax.process_count(), "devices": len(mesh.devices.flat),
-          "loss": float(metrics["loss"].addressable_data(0)),
-          "params": [float(np.abs(x).sum()) for x in leaves]}
+  return {"processes": jax.process_count(), "devices": len(mesh.devices.flat)} | summary(
+      metrics["loss"], metrics["grad_norm"], new["params"])

@@ -1,6 +1,8 @@
 """The damped GN step and the unrolled coarse-to-fine refinement: parity, convergence,
 gradients, and bad input."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import jaxopt
@@ -15,6 +17,7 @@ from drs_vpt_jax.align import synthetic
 CONSISTENT = align.AlignConfig(normalize_features=False)  # synthetic features are exact samples
 
 
+@functools.lru_cache(maxsize=None)  # one traced program per set-up, shared by the tests
 def _refine(config=CONSISTENT, damping=0.0):
   return jax.jit(lambda T, P, levels, K, hw: align.refine(T, P, levels, K, hw, config, damping),
                  static_argnums=4)
@@ -28,7 +31,7 @@ def test_undamped_step_equals_jaxopt_gauss_newton():
   P, K = p.points[0], p.K[0]
   config = align.AlignConfig()
   kernel = config.robust
-  xi, ok, _ = align.gn_step(T, P, lvl, K, 0.0, config)
+  xi, ok, _ = jax.jit(align.gn_step, static_argnums=5)(T, P, lvl, K, 0.0, config)
 
   # The same least-squares problem for jaxopt: IRLS weights and validity frozen at T,
   # residual sqrt(w) (F_P - F_I(pi(exp(xi) T P))) with jaxopt's own autodiff Jacobian.
@@ -40,7 +43,8 @@ def test_undamped_step_equals_jaxopt_gauss_newton():
     r = lvl.point_features - geo.bilinear_sample(lvl.image_features, uv)[0]
     return (jnp.sqrt(w)[:, None] * jnp.where(lin.valid[:, None], r, 0.0)).ravel()
 
-  ref = jaxopt.GaussNewton(residual_fun=residual, maxiter=1).run(jnp.zeros(6)).params
+  ref = jax.jit(lambda x0: jaxopt.GaussNewton(residual_fun=residual, maxiter=1).run(x0).params)(
+      jnp.zeros(6))  # one program: op by op, its hundreds of small ops compile one by one
   assert bool(ok)
   np.testing.assert_allclose(np.asarray(xi), np.asarray(ref), atol=1e-5 * np.abs(ref).max())
 

@@ -109,12 +109,12 @@ def test_every_trainable_param_gets_a_gradient(params):
   grads = jax.jit(jax.grad(_proxy_total_loss))(_visible(params), images, K, scan, T_gt)
   flat = jax.tree_util.tree_flatten_with_path(grads["params"])[0]
   dead = []
-  for path, g in flat:
-    name = param_path(path)
-    assert bool(jnp.all(jnp.isfinite(g))), name
+  for path, g in flat:  # in NumPy: an eager jnp reduction per leaf shape is a compile each
+    name, g = param_path(path), np.asarray(g)
+    assert np.all(np.isfinite(g)), name
     if name.startswith("encoder/"):
-      assert float(jnp.abs(g).max()) == 0.0, f"frozen {name} got a gradient"
-    elif float(jnp.abs(g).max()) == 0.0:
+      assert np.abs(g).max() == 0.0, f"frozen {name} got a gradient"
+    elif np.abs(g).max() == 0.0:
       dead.append(name)
   assert not dead, f"no gradient reaches {dead}"
 

@@ -12,7 +12,6 @@ import sys
 import textwrap
 
 import numpy as np
-import pytest
 
 from conftest import HANG_GUARD_S
 
@@ -76,7 +75,7 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   uninterrupted run bit for bit. The reference is the victim's own trajectory before the kill:
   its later checkpoints are set aside, so that the resumed run starts from the first one and
   recomputes them. Two training processes; the victim's console is checked as a user reads it."""
-  steps, every, kill_at = 10, 2, 6
+  steps, every, kill_at = 8, 2, 4
   victim = _train(tmp_path, steps, every, ["--config.train.keep=10"])
   printed = []
   for line in victim.stdout:
@@ -135,11 +134,13 @@ SHARDED = textwrap.dedent("""
   import jax, jax.numpy as jnp, numpy as np
   from jax.sharding import PartitionSpec as P
   sys.path.insert(0, "tests")
-  from small_train import small_config, small_setup, two_host_step
+  from small_train import hosts_batch, small_setup, summary
   from drs_vpt_jax import parallel, train
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
   from drs_vpt_jax.utils.config import replace_nested
-  cfg, model_config, batch, state, step = small_setup(batch_size=8)
+  # Both hosts' batches of the two-process run (4 each): the one-device reference of all three.
+  cfg, model_config, state, step = small_setup(batch_size=4)
+  batch = hosts_batch(cfg, model_config, [0, 1])
   one_step = jax.jit(step)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
   with jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1])):  # traced as train.py does
@@ -161,14 +162,13 @@ SHARDED = textwrap.dedent("""
                                                          parallel.global_batch(batch, mesh))
   diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(a)).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s8["params"])))
-  # The reference of the two-process run: this process's first two devices.
-  two_devices = two_host_step(state, step, *small_config(batch_size=1))
   print(json.dumps({"loss_1": float(m1["loss"]), "loss_8": float(m8["loss"]), "param_rel": diff,
+                    "grad_1": float(m1["grad_norm"]), "grad_8": float(m8["grad_norm"]),
                     "sharded_params": int(sharded_params), "ok": bool(m1["update_ok"]),
                     "sharded_moments": int(sharded_moments),
                     "nan_ok": bool(m_nan["update_ok"]), "nan_grad": float(m_nan["grad_norm"]),
                     "nan_unchanged": unchanged, "nan_step": int(s_nan["step"]),
-                    "two_devices": two_devices}))
+                    "one_device": summary(m1["loss"], m1["grad_norm"], s1["params"])}))
 """)
 
 MULTIPROCESS = textwrap.dedent("""
@@ -177,9 +177,9 @@ MULTIPROCESS = textwrap.dedent("""
   from drs_vpt_jax import parallel
   parallel.initialize()  # joins the two processes (gloo): JAX_COORDINATOR_ADDRESS is set
   sys.path.insert(0, "tests")
-  from small_train import small_setup, two_host_step
-  cfg, model_config, _, state, step = small_setup(batch_size=1)
-  print(json.dumps(two_host_step(state, step, cfg, model_config)))
+  from small_train import small_setup, two_process_step
+  cfg, model_config, state, step = small_setup(batch_size=4)
+  print(json.dumps(two_process_step(state, step, cfg, model_config)))
 """)
 
 
@@ -188,10 +188,10 @@ def _last_json(out: str) -> dict:
 
 
 def test_sharded_and_two_process_steps_equal_one_device_and_nan_guard():
-  """Three properties from three processes (the one-process 2-device reference is computed in the
-  sharded process: one process and one compile fewer than a test each): the train step on
-  an 8-device data x FSDP mesh equals it on one device; two processes of one device each
-  (gloo) equal one process with two devices; the NaN guard skips a poisoned batch."""
+  """Three properties from three processes, against one reference: the train step on one
+  device over both hosts' batches. On an 8-device data x FSDP mesh it equals the reference;
+  two processes of one device each (gloo), each reading its own data shard, equal it; the NaN
+  guard skips a poisoned batch."""
   with socket.socket() as s:  # a free port for the coordinator
     s.bind(("127.0.0.1", 0))
     port = str(s.getsockname()[1])
@@ -213,12 +213,20 @@ def test_sharded_and_two_process_steps_equal_one_device_and_nan_guard():
   assert r["sharded_params"] > 0 and r["sharded_moments"] == 2 * r["sharded_params"]
   # Sums over the batch and the FSDP gathers reorder float32 additions: 1e-5 relative.
   assert abs(r["loss_1"] - r["loss_8"]) <= 1e-5 * abs(r["loss_1"])
+  assert abs(r["grad_1"] - r["grad_8"]) <= 1e-5 * abs(r["grad_1"])
   assert r["param_rel"] < 1e-5
   # The NaN guard on an injected NaN batch: the update is skipped, the state kept, the step counted.
   assert r["ok"] and not r["nan_ok"] and not np.isfinite(r["nan_grad"])
   assert r["nan_unchanged"] and r["nan_step"] == 1
-  one = r["two_devices"]
-  assert (two[0]["processes"], one["processes"], two[0]["devices"], one["devices"]) == (2, 1, 2, 2)
-  # The same program over a 2-device mesh; gloo's all-reduce of two addends is exact.
-  assert two[0]["loss"] == two[1]["loss"] == one["loss"]
-  assert two[0]["params"] == two[1]["params"] == one["params"]
+  assert (two[0]["processes"], two[0]["devices"]) == (2, 2)
+  # One SPMD program: both processes hold the same replicated result.
+  assert two[0]["loss"] == two[1]["loss"] and two[0]["params"] == two[1]["params"]
+  # Against one device: the batch mean and gloo's all-reduce reorder float32 additions. A
+  # process that read the other's shard, or a gradient missing the all-reduce, is far outside.
+  # (The first step's learning rate is 0: the params check the state's round trip; a step
+  # that moved them would not do: Adam's first update, lr * g / |g|, turns float32 rounding of
+  # near-zero gradients into differences of lr.)
+  one = r["one_device"]
+  for key in ("loss", "grad_norm"):
+    assert abs(two[0][key] - one[key]) <= 1e-5 * abs(one[key]), key
+  assert two[0]["params"] == one["params"]
