@@ -2,7 +2,7 @@ r"""Classical-mode calibration on real KITTI frames and rendered streets, single
 prints JSON.
 
   python benchmarks/classical_kitti.py [--folder kitti_object | --root DIR | --synthetic N]
-      [--mode both] [--trials 10] [--seed 0]
+      [--mode both] [--trials 10] [--seed 0] [--min-frames 3]
 
 Frames: the KITTI object folder `--folder` of ../shared/realdata (or any `--root` in that
 layout; P2 camera, calib file), or `--synthetic N` streets rendered as `make demo` renders
@@ -62,14 +62,15 @@ def synthetic_frames(n: int) -> list[tuple]:
   return out
 
 
-def _trial(frames: list[tuple], D: np.ndarray, timer: dict) -> dict:
+def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int) -> dict:
   """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
   from drs_vpt_jax.align import calibrate, classical_check
   inputs = [calibrate.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
   result = calibrate.calibrate(inputs)
   seconds = time.perf_counter() - start
-  verdict = classical_check.check(result, inputs)
+  verdict = classical_check.check(result, inputs,
+                                  rules=classical_check.CheckConfig(min_frames=min_frames))
   truth = [f[4] for f in frames]
   mean = lambda poses: tuple(np.mean([pose_errors(T, T_true)[k] for T, T_true in
                                       zip(poses, truth)]) for k in (0, 1))
@@ -84,20 +85,22 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict) -> dict:
           "seconds": None if first is seconds else seconds}
 
 
-def run(frames: list[tuple], modes: list[str], trials: int, seed: int) -> dict:
+def run(frames: list[tuple], modes: list[str], trials: int, seed: int, min_frames: int) -> dict:
   from drs_vpt_jax.align import classical
   out, timer = {"config": repr(classical.ClassicalConfig())}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], classical.perturbation(rng), timer) for _ in range(trials)]
+      rows += [_trial([frame], classical.perturbation(rng), timer, min_frames)
+               for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, classical.perturbation(rng), timer) for _ in range(trials)]
+    rows = [_trial(frames, classical.perturbation(rng), timer, min_frames)
+            for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
   return out
@@ -140,6 +143,8 @@ def main():
   parser.add_argument("--mode", choices=("single", "multi", "both"), default="both")
   parser.add_argument("--trials", type=int, default=10, help="perturbations (per frame: single)")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--min-frames", type=int, default=3,
+                      help="the self-check's min_frames (1: single frames judged on their own)")
   args = parser.parse_args()
   frames = (synthetic_frames(args.synthetic) if args.synthetic else
             kitti_frames(args.root or os.path.join(REALDATA, args.folder)))
@@ -147,7 +152,7 @@ def main():
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}
   modes = ["single", "multi"] if args.mode == "both" else [args.mode]
-  out.update(run(frames, modes, args.trials, args.seed))
+  out.update(run(frames, modes, args.trials, args.seed, args.min_frames))
   print(json.dumps(out, indent=1))
 
 

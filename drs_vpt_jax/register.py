@@ -5,7 +5,7 @@ r"""Register camera images to a scan from the command line; write the pose and p
   python -m drs_vpt_jax.register --scan cloud.ply --image a.png --image b.png \
       --intrinsics 585,585,320,240 --params weights/drs_vpt --preset full --out out/register
   python -m drs_vpt_jax.register --mode classical --scan 000000.bin --image 000000.png \
-      --calib 000000.txt --out out/classical      # refine the calibration, no weights
+      --calib 000000.txt --min-frames 1 --out out/classical  # refine from one frame, no weights
   python -m drs_vpt_jax.register --mode classical --source kitti_object \
       --root ../shared/realdata/kitti_object_more --frames 0:3 --out out/rig  # one rig, 3 frames
 
@@ -16,7 +16,8 @@ guess (default: the reference). The classical mode calibrates one extrinsic over
 frames of a rig (align/calibrate.py): repeat --scan/--image pairs (one --calib for all or one
 per frame), or name a dataset reader's items (--source/--root/--frames; the reference is the
 reader's calibration). pose.json then also holds "frames" (each frame's poses and errors), and
-overlay_frame_<k>.png shows each frame before and after.
+overlay_frame_<k>.png shows each frame before and after. A result is accepted from
+--min-frames frames (3): one frame's self-check let worse poses through.
 
 Writes DIR/pose.json (T_cam0_scan, the raw head's T_init, per-level poses; with a reference
 pose, its rotation and translation errors) and pictures: overlay.png (the scan on image 0
@@ -203,9 +204,10 @@ def source_frames(args) -> list:
   return [source[i] for i in indices]
 
 
-def run_classical(frames: list) -> tuple[list, int]:
-  """Calibrate the frames jointly and check the result: (each frame's Result, the frame whose
-  pictures are drawn: the first one used; only it carries the feature maps)."""
+def run_classical(frames: list, min_frames: int) -> tuple[list, int]:
+  """Calibrate the frames jointly and check the result (accepted from `min_frames` frames):
+  (each frame's Result, the frame whose pictures are drawn: the first one used; only it carries
+  the feature maps)."""
   from drs_vpt_jax.align import calibrate, classical, classical_check  # noqa: PLC0415
   config = classical.ClassicalConfig()
   c = calibrate.calibrate(frames, config)
@@ -215,7 +217,7 @@ def run_classical(frames: list) -> tuple[list, int]:
                      f"initial guess, fewer than the {config.min_edge_points} it needs in at "
                      "least one frame (a scan with few depth discontinuities, or one that barely "
                      "overlaps the image)")
-  v = classical_check.check(c, frames, config)
+  v = classical_check.check(c, frames, config, classical_check.CheckConfig(min_frames=min_frames))
   verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
       "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
   shown = int(np.argmax(c.used))
@@ -376,6 +378,10 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--root", help="the --source reader's dataset folder")
   p.add_argument("--option", action="append", default=[], help="--source argument key=value")
   p.add_argument("--frames", help="items of --source: i,j,k or start:stop (default all)")
+  p.add_argument("--min-frames", type=int, default=3,
+                 help="classical mode: frames a result needs to be accepted (1 accepts one "
+                 "frame on its cost test alone: worse than its start in 17-21 %% of the "
+                 "accepted single-frame KITTI trials, benchmarks/RESULTS.md)")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")
@@ -389,7 +395,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     if args.mode == "classical":
       frames, refs = classical_frames(args)
-      per_frame, shown = run_classical(frames)
+      per_frame, shown = run_classical(frames, args.min_frames)
       result, T_ref = per_frame[shown], refs[shown]
     else:
       images, intrinsics, scan, T_ref = load_inputs(args)

@@ -100,7 +100,9 @@ def test_non_finite_pose_is_never_written():
     register.pose_record(result, None)
 
 
-def test_classical_mode_refines_a_perturbed_calibration(tmp_path):
+def test_classical_mode_refines_one_frame_but_does_not_accept_it_by_default(tmp_path, capsys):
+  """One frame is refined (its stages in T_levels), but by default a result needs three
+  frames: rejected, the start written back, exit 3, and the user told what to do."""
   from drs_vpt_jax.align import classical
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
@@ -108,11 +110,14 @@ def test_classical_mode_refines_a_perturbed_calibration(tmp_path):
   np.savetxt(tmp_path / "guess.txt", delta @ T_true)
   out = tmp_path / "classical"
   assert register.main(_args(out, mode="classical", init_pose=tmp_path / "guess.txt",
-                            **STREET)) == 0
+                            **STREET)) == 3
   record = _check_outputs(out)
   errors = record["errors"]
   final = errors[f"level_{len(record['T_levels']) - 1}"]
   assert errors["init"]["rot_deg"] > 0.9 and final["rot_deg"] < errors["init"]["rot_deg"]
+  assert record["verdict"]["status"] == "rejected"
+  np.testing.assert_array_equal(np.asarray(record["T_cam0_scan"]), np.asarray(record["T_init"]))
+  assert "1 frame(s) cannot vouch for the result" in capsys.readouterr().err
 
 
 def test_learned_pose_that_sees_no_point_exits_2(tmp_path, tiny_checkpoint, capsys, monkeypatch):
@@ -191,15 +196,16 @@ def test_classical_start_it_cannot_improve_is_returned_unchanged(tmp_path, capsy
 
 
 def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
-  """One KITTI frame's edges leave the translation loose (sigma above 5 cm on every frame
-  measured): it is reported and kept at the start; only the rotation moves."""
+  """Accepted from one frame (--min-frames 1): its edges leave the translation loose (sigma
+  above 5 cm on every KITTI frame measured): it is reported and kept at the start; only the
+  rotation moves."""
   from drs_vpt_jax.align import classical
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
   np.savetxt(tmp_path / "guess.txt", classical.perturbation(np.random.default_rng(3)) @ T_true)
   out = tmp_path / "classical"
   assert register.main(_args(out, mode="classical", init_pose=tmp_path / "guess.txt",
-                            **STREET)) == 0
+                            min_frames=1, **STREET)) == 0
   record = json.load(open(out / "pose.json"))
   v = record["verdict"]
   assert v["status"] == "unconstrained" and "translation" in v["unconstrained"]

@@ -28,7 +28,9 @@ better than its start:
     the odd frames are calibrated alone from the same start and their corrections must agree
     within `max_subset_deg` (and `max_subset_m` where the translation is refined). Halves of
     two or three frames disagree by 0.6-2.3 deg even where the joint result is good (the
-    rendered rigs), so the halves are compared only from 8 frames (halves of 4).
+    rendered rigs), so the halves are compared only from 8 frames (halves of 4);
+  - at least `min_frames` frames (3): one frame's cost and votes do not tell a better pose from
+    a worse one often enough (see CheckConfig).
 """
 
 from __future__ import annotations
@@ -62,6 +64,10 @@ class CheckConfig:
   min_subset_frames: int = 8  # frames in the solve from which the halves must agree
   max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
   max_subset_m: float = 0.05  # their translation difference, where the translation is refined
+  # Frames a result needs to be accepted. One frame has no other to vote: its accepted results
+  # were worse than their start in 17-21 % of the KITTI trials, three frames' in 0 of 35
+  # (benchmarks/RESULTS.md). 1 accepts a single frame on its cost test alone.
+  min_frames: int = 3
 
 
 class Verdict(NamedTuple):
@@ -166,8 +172,10 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
         not loose and subsets["trans_m"] > rules.max_subset_m):
       return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                   f"{subsets['trans_m']:.3f} m", subsets)
-  # One frame has no other frame to vote: its results were worse than the start in 17-21 % of
-  # the accepted KITTI trials, against 0 of 35 for three frames (benchmarks/RESULTS.md).
+  if len(frame_costs) < rules.min_frames:
+    return keep(f"{len(frame_costs)} frame(s) cannot vouch for the result (cost {c0:.4f} -> "
+                f"{c1:.4f}; T_levels holds it): calibrate {rules.min_frames} or more frames of "
+                f"the rig together, or lower min_frames (register --min-frames)", subsets)
   caveat = ("; one frame is weak evidence: calibrate several frames of the rig together"
             if len(frame_costs) == 1 else "")
   if weak:
