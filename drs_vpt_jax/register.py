@@ -204,10 +204,10 @@ def source_frames(args) -> list:
   return [source[i] for i in indices]
 
 
-def run_classical(frames: list, min_frames: int) -> tuple[list, int]:
-  """Calibrate the frames jointly and check the result (accepted from `min_frames` frames):
-  (each frame's Result, the frame whose pictures are drawn: the first one used; only it carries
-  the feature maps)."""
+def run_classical(frames: list, rules) -> tuple[list, int]:
+  """Calibrate the frames jointly and check the result by `rules` (a CheckConfig): (each
+  frame's Result, the frame whose pictures are drawn: the first one used; only it carries the
+  feature maps)."""
   from drs_vpt_jax.align import calibrate, classical, classical_check  # noqa: PLC0415
   config = classical.ClassicalConfig()
   c = calibrate.calibrate(frames, config)
@@ -217,7 +217,7 @@ def run_classical(frames: list, min_frames: int) -> tuple[list, int]:
                      f"initial guess, fewer than the {config.min_edge_points} it needs in at "
                      "least one frame (a scan with few depth discontinuities, or one that barely "
                      "overlaps the image)")
-  v = classical_check.check(c, frames, config, classical_check.CheckConfig(min_frames=min_frames))
+  v = classical_check.check(c, frames, config, rules)
   verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
       "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
   shown = int(np.argmax(c.used))
@@ -394,8 +394,10 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(attach_values(sys.argv[1:] if argv is None else argv))
   try:
     if args.mode == "classical":
+      from drs_vpt_jax.align.classical_check import CheckConfig  # noqa: PLC0415
+      rules = CheckConfig(min_frames=args.min_frames)  # checked before any work
       frames, refs = classical_frames(args)
-      per_frame, shown = run_classical(frames, args.min_frames)
+      per_frame, shown = run_classical(frames, rules)
       result, T_ref = per_frame[shown], refs[shown]
     else:
       images, intrinsics, scan, T_ref = load_inputs(args)

@@ -69,6 +69,11 @@ class CheckConfig:
   # (benchmarks/RESULTS.md). 1 accepts a single frame on its cost test alone.
   min_frames: int = 3
 
+  def __post_init__(self):
+    if self.min_frames < 1:
+      raise ValueError(f"min_frames (register --min-frames) must be at least 1, got "
+                       f"{self.min_frames}")
+
 
 class Verdict(NamedTuple):
   status: str  # "improved", "unconstrained" or "rejected"
