@@ -93,6 +93,11 @@ def frame_costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Arr
   return jax.vmap(sums)(T, points, level.image_features, level.point_weights, K)
 
 
+def pooled(cost: jax.Array, weight: jax.Array) -> jax.Array:
+  """The frames' mean cost from `frame_costs`' per-frame sums."""
+  return jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9)
+
+
 def level_intrinsics_of(K: jax.Array, canvas: tuple[int, int], level: PyramidLevel) -> jax.Array:
   """K [F, 3, 3] of a level whose maps cover the canvas."""
   return level_intrinsics(K, canvas, level.image_features.shape[1:3])
@@ -117,7 +122,7 @@ def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
       failed = failed | failed_i
     cost, weight = frame_costs(T, P, levels[last], level_intrinsics_of(K, canvas, levels[last]),
                                config)
-    return jnp.stack(stages), failed, jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9)
+    return jnp.stack(stages), failed, pooled(cost, weight)
 
   return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
 

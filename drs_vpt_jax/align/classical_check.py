@@ -93,7 +93,7 @@ def _costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
   """(pooled mean cost, each frame's mean cost [F]): T [F, 4, 4], points [F, N, 3], level
   [F, ...], K [F, 3, 3] of the level (`calibrate.frame_costs`)."""
   cost, weight = calibrate.frame_costs(T, points, level, K, config)
-  return jnp.sum(cost) / jnp.maximum(jnp.sum(weight), 1e-9), cost / jnp.maximum(weight, 1e-9)
+  return calibrate.pooled(cost, weight), cost / jnp.maximum(weight, 1e-9)
 
 
 @functools.partial(jax.jit, static_argnums=4)
