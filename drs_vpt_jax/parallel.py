@@ -43,8 +43,13 @@ def _multi_process_env() -> bool:
           and "," in env.get("TPU_WORKER_HOSTNAMES", ""))
 
 
-def initialize(timeout_s: int = 300) -> None:
-  """Start jax.distributed where the environment asks for several processes."""
+def initialize(timeout_s: int = 300, heartbeat_timeout_s: int = 100) -> None:
+  """Start jax.distributed where the environment asks for several processes.
+
+  timeout_s bounds the wait for all processes to join; a process whose heartbeat the
+  coordinator misses for heartbeat_timeout_s is declared dead and every process aborts (a
+  suspended VM or a wall-clock step looks the same: raise it where that can happen).
+  """
   if not _multi_process_env() or jax.distributed.is_initialized():
     return
   if os.environ.get("JAX_PLATFORMS", "").startswith("cpu"):
@@ -54,7 +59,8 @@ def initialize(timeout_s: int = 300) -> None:
     kwargs = {"coordinator_address": os.environ["JAX_COORDINATOR_ADDRESS"],
               "num_processes": int(os.environ["JAX_NUM_PROCESSES"]),
               "process_id": int(os.environ["JAX_PROCESS_ID"])}
-  jax.distributed.initialize(initialization_timeout=timeout_s, **kwargs)
+  jax.distributed.initialize(initialization_timeout=timeout_s,
+                             heartbeat_timeout_seconds=heartbeat_timeout_s, **kwargs)
   log.info("process %d of %d, %d local / %d global devices", jax.process_index(),
            jax.process_count(), jax.local_device_count(), jax.device_count())
 

@@ -175,7 +175,10 @@ MULTIPROCESS = textwrap.dedent("""
   import json, sys
   import jax
   from drs_vpt_jax import parallel
-  parallel.initialize()  # joins the two processes (gloo): JAX_COORDINATOR_ADDRESS is set
+  # Joins the two processes (gloo; JAX_COORDINATOR_ADDRESS is set). The heartbeat timeout is
+  # a hang guard: at jax's 100 s a CI run aborted both after 93 s (both "stopped sending
+  # heartbeats"; only a suspended machine or a wall-clock step explains that so early).
+  parallel.initialize(heartbeat_timeout_s=int(sys.argv[1]))
   sys.path.insert(0, "tests")
   from small_train import small_setup, two_process_step
   cfg, model_config, state, step = small_setup(batch_size=4)
@@ -196,15 +199,16 @@ def test_sharded_and_two_process_steps_equal_one_device_and_nan_guard():
     s.bind(("127.0.0.1", 0))
     port = str(s.getsockname()[1])
   pair = [subprocess.Popen(
-      [sys.executable, "-c", MULTIPROCESS], cwd=ROOT, stdout=subprocess.PIPE,
+      [sys.executable, "-c", MULTIPROCESS, str(HANG_GUARD_S)], cwd=ROOT, stdout=subprocess.PIPE,
       stderr=subprocess.PIPE, text=True,
       env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                JAX_PROCESS_ID=str(k))) for k in (0, 1)]
-  two = []
-  for p in pair:
-    out, err = p.communicate(timeout=HANG_GUARD_S)
-    assert p.returncode == 0, err[-3000:]
-    two.append(_last_json(out))
+  runs = [p.communicate(timeout=HANG_GUARD_S) for p in pair]
+  # Both processes' logs: the first to die names the cause, the other only its consequence.
+  assert all(p.returncode == 0 for p in pair), "\n".join(
+      f"process {k}, exit {p.returncode}:\n{err[-2000:]}"
+      for k, (p, (_, err)) in enumerate(zip(pair, runs)))
+  two = [_last_json(out) for out, _ in runs]
   # After the pair, so that the three do not compete for the cores.
   run = subprocess.run([sys.executable, "-c", SHARDED], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=HANG_GUARD_S)
