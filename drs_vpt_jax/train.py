@@ -271,7 +271,10 @@ def throughput(steps_per_s: float, cfg, flops: float) -> dict[str, float]:
 
 
 def compile_step(step_fn, state: dict, batch: dict, cfg):
-  """The jitted train step compiled before its first call, saying what and how long."""
+  """The jitted train step compiled before its first call, saying what and how long.
+
+  Every process waits for the others' compiles before the first call: CPU collectives (gloo)
+  give up connecting after a fixed timeout that a slower host's compile can exceed."""
   b, v, h, w = batch["images"].shape[:4]
   cache = jax.config.jax_compilation_cache_dir
   print(f"compiling the train step: {cfg.model.preset} preset, batch {b} x {v} view(s) of "
@@ -281,6 +284,7 @@ def compile_step(step_fn, state: dict, batch: dict, cfg):
   start = time.perf_counter()
   compiled = step_fn.lower(state, batch).compile()
   print(f"compiled in {time.perf_counter() - start:.0f} s", flush=True)
+  parallel.barrier("train_step_compiled")
   return compiled
 
 

@@ -60,13 +60,16 @@ def two_process_step(state, step, cfg, model_config) -> dict:
   """The train step on a data=2 mesh of one device in each of two processes, each reading its
   own data shard: {processes, devices} and the summary of the new state."""
   from jax.sharding import NamedSharding, PartitionSpec as P
-  from drs_vpt_jax import parallel
+  from drs_vpt_jax import parallel, train
   batch = hosts_batch(cfg, model_config, [jax.process_index()])
   mesh = parallel.make_mesh(data=2)
+  # device_put onto a mesh of both processes checks that the value is the same on each, with
+  # one collective per leaf: both must arrive (gloo's connect timeout is fixed).
   parallel.barrier("batch_ready")
   replicated = NamedSharding(mesh, P())
-  with jax.set_mesh(mesh):  # traced as train.py does
-    new, metrics = jax.jit(step, out_shardings=(replicated, replicated))(
-        jax.device_put(state, replicated), parallel.global_batch(batch, mesh))
+  state, batch = jax.device_put(state, replicated), parallel.global_batch(batch, mesh)
+  with jax.set_mesh(mesh):  # traced and compiled as train.py does (all compile, then run)
+    new, metrics = train.compile_step(jax.jit(step, out_shardings=(replicated, replicated)),
+                                      state, batch, cfg)(state, batch)
   return {"processes": jax.process_count(), "devices": len(mesh.devices.flat)} | summary(
       metrics["loss"], metrics["grad_norm"], new["params"])
