@@ -10,6 +10,12 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import synthetic
 
 
+# Jitted: eagerly, every operation of a linearization is a compile of its own (seconds each test).
+_linearize = jax.jit(align.linearize)
+_normal_equations = jax.jit(align.normal_equations, static_argnums=1)
+_accumulate = jax.jit(align.accumulate_normal_equations, static_argnums=4)
+
+
 def _level_problem(dtype, seed=0, n=300):
   """One element of a small synthetic problem, perturbed off the ground truth."""
   p = synthetic.make_problem(seed, num_points=n, dim=8, image_hw=(60, 80), level_scales=(1.0,),
@@ -50,11 +56,12 @@ def test_cauchy_is_pixloc_scaled_barron_and_barron_limits():
 def test_residual_jacobian_matches_finite_differences_float64():
   with jax.enable_x64(True):
     T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64)
-    lin = align.linearize(T, P, fp, wp, fi, wi, K)
+    lin = _linearize(T, P, fp, wp, fi, wi, K)
     J = np.asarray(align.jacobian(lin))
 
+    @jax.jit
     def residual(xi):
-      return align.linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, fi, wi, K).residual
+      return _linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, fi, wi, K).residual
 
     eps = 1e-6
     fd = np.stack([(np.asarray(residual(jnp.asarray(e))) - np.asarray(residual(jnp.asarray(-e))))
@@ -71,9 +78,9 @@ def test_residual_jacobian_matches_finite_differences_float64():
 def test_fused_normal_equations_equal_full_jacobian_form():
   with jax.enable_x64(True):
     T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64, seed=1)
-    lin = align.linearize(T, P, fp, wp, fi, wi, K)
+    lin = _linearize(T, P, fp, wp, fi, wi, K)
     kernel = align.RobustKernel("cauchy", 0.1)
-    ne = align.normal_equations(lin, kernel)
+    ne = _normal_equations(lin, kernel)
     J = np.asarray(align.jacobian(lin))
     r = np.asarray(lin.residual)
     w = np.asarray(lin.weight) * np.asarray(kernel(jnp.sum(lin.residual**2, -1))[1])
@@ -89,9 +96,9 @@ def test_corrupt_points_are_excluded_exactly():
   bad_fp = fp.at[2].set(jnp.nan).at[4, 3].set(jnp.inf)
   bad_wp = wp.at[3].set(0.0)
   kernel = align.RobustKernel("cauchy", 0.1)
-  ne = align.normal_equations(align.linearize(T, bad_P, bad_fp, bad_wp, fi, wi, K), kernel)
+  ne = _normal_equations(_linearize(T, bad_P, bad_fp, bad_wp, fi, wi, K), kernel)
   keep = slice(5, None)
-  ref = align.normal_equations(align.linearize(T, P[keep], fp[keep], wp[keep], fi, wi, K), kernel)
+  ref = _normal_equations(_linearize(T, P[keep], fp[keep], wp[keep], fi, wi, K), kernel)
   for got, want in zip(ne, ref):
     assert np.isfinite(np.asarray(got)).all()
     # Float32 sums over 50 and 45 rows: different reduction trees, so entries that cancel
@@ -104,8 +111,8 @@ def test_blocked_accumulation_equals_one_pass():
   """Summing the system over padded blocks of points (cache blocking) changes nothing."""
   T, P, fp, wp, fi, wi, K = _level_problem(jnp.float32, seed=3, n=250)
   level = align.PyramidLevel(fp, wp, fi, wi)
-  one = align.accumulate_normal_equations(T, P, level, K, align.AlignConfig(chunk_size=250))
+  one = _accumulate(T, P, level, K, align.AlignConfig(chunk_size=250))
   for chunk in (7, 64, 1000):
-    got = align.accumulate_normal_equations(T, P, level, K, align.AlignConfig(chunk_size=chunk))
+    got = _accumulate(T, P, level, K, align.AlignConfig(chunk_size=chunk))
     for a, b in zip(got, one):
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-6)

@@ -48,8 +48,8 @@ def test_float32_log_exp_roundtrip(angle):
 
 
 def test_exp_and_log_have_finite_gradients_at_zero():
-  g_exp = jax.jacfwd(geo.se3_exp)(jnp.zeros(6))
-  g_log = jax.jacrev(geo.se3_log)(jnp.eye(4))
+  g_exp = jax.jit(jax.jacfwd(geo.se3_exp))(jnp.zeros(6))  # eagerly: a compile per operation
+  g_log = jax.jit(jax.jacrev(geo.se3_log))(jnp.eye(4))
   assert np.isfinite(np.asarray(g_exp)).all() and np.isfinite(np.asarray(g_log)).all()
   # d exp / d xi at 0 is the generator basis: translation columns then hat(e_i).
   np.testing.assert_allclose(np.asarray(g_exp[:3, 3, :3]), np.eye(3), atol=1e-7)
