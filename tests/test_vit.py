@@ -1,5 +1,7 @@
 """DINOv2 in Flax against HF transformers (torch CPU, random weights) and torch's resampler."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -246,23 +248,26 @@ def test_cli_converts_safetensors_and_pth(tmp_path):
 def test_frozen_encoder_gets_no_gradient_and_no_optimizer_state():
   config = ViTConfig(32, 1, 2, 64)
   images = jnp.ones((1, 28, 28, 3))
-  params = DinoV2(config).init(jax.random.key(0), images)["params"]
+  # Jitted throughout: eagerly, every operation is a compile of its own.
+  params = jax.jit(DinoV2(config).init)(jax.random.key(0), images)["params"]
 
-  def loss(p, frozen):
+  @functools.partial(jax.jit, static_argnums=1)
+  @jax.grad
+  def loss_grad(p, frozen):  # d sum(tokens^2) / d params
     tokens, taps = DinoV2(config, frozen=frozen).apply({"params": p}, images, layers=(0,))
     assert taps[0].shape == tokens.shape == (1, 2, 2, 32)
     return jnp.sum(tokens**2)
 
-  g_frozen = jax.grad(loss)(params, True)
+  g_frozen = loss_grad(params, True)
   assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(g_frozen))
-  g = jax.grad(loss)(params, False)
+  g = loss_grad(params, False)
   assert any(np.abs(np.asarray(x)).max() > 0 for x in jax.tree.leaves(g))
 
   tree = {"image_encoder": params, "head": {"w": jnp.ones(3)}}
   tx = optim.with_frozen(optax.adam(0.1), tree, [r"^image_encoder/"])
-  state = tx.init(tree)
+  state = jax.jit(tx.init)(tree)
   grads = jax.tree.map(jnp.ones_like, tree)
-  updates, _ = tx.update(grads, state, tree)
+  updates, _ = jax.jit(tx.update)(grads, state, tree)
   assert all(np.all(np.asarray(u) == 0) for u in jax.tree.leaves(updates["image_encoder"]))
   assert np.all(np.asarray(updates["head"]["w"]) != 0)
   # Adam moments exist for the head only.
