@@ -295,7 +295,7 @@ def test_swiglu_model_matches_hf_transformers():
 def test_bf16_compute_is_close_to_float32():
   config = ViTConfig(64, 2, 4, 256)
   images = jnp.asarray(np.random.default_rng(0).normal(size=(1, 56, 42, 3)), jnp.float32)
-  params = DinoV2(config).init(jax.random.key(0), images)["params"]
-  ref, _ = DinoV2(config).apply({"params": params}, images)
-  got, _ = DinoV2(config, dtype=jnp.bfloat16).apply({"params": params}, images)
+  params = jax.jit(DinoV2(config).init)(jax.random.key(0), images)["params"]
+  forward = lambda dtype: jax.jit(DinoV2(config, dtype=dtype).apply)({"params": params}, images)
+  (ref, _), (got, _) = forward(jnp.float32), forward(jnp.bfloat16)
   assert got.dtype == jnp.float32 and _rel_err(got, ref) < 0.05
