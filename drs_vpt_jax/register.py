@@ -42,7 +42,7 @@ import argparse
 import json
 import os
 import sys
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -51,6 +51,9 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample
+
+if TYPE_CHECKING:  # imported where used: the learned mode does not load the classical code
+  from drs_vpt_jax.align import classical_check
 
 
 class Result(NamedTuple):
@@ -204,7 +207,7 @@ def source_frames(args) -> list:
   return [source[i] for i in indices]
 
 
-def run_classical(frames: list, rules) -> tuple[list, int]:
+def run_classical(frames: list, rules: classical_check.CheckConfig) -> tuple[list, int]:
   """Calibrate the frames jointly and check the result by `rules` (a CheckConfig): (each
   frame's Result, the frame whose pictures are drawn: the first one used; only it carries the
   feature maps)."""

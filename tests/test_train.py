@@ -177,7 +177,7 @@ MULTIPROCESS = textwrap.dedent("""
   from drs_vpt_jax import parallel
   # Joins the two processes (gloo; JAX_COORDINATOR_ADDRESS is set). The heartbeat timeout is
   # a hang guard: at jax's 100 s a CI run aborted both after 93 s (both "stopped sending
-  # heartbeats"; only a suspended machine or a wall-clock step explains that so early).
+  # heartbeats", so early that a suspended machine or a wall-clock step is the likely cause).
   parallel.initialize(heartbeat_timeout_s=int(sys.argv[1]))
   sys.path.insert(0, "tests")
   from small_train import small_setup, two_process_step
