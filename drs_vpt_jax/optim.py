@@ -3,7 +3,13 @@
 As MapAnything V1's recipe (reference note 4.1): AdamW with betas (0.9, 0.95) and weight decay
 0.05 except on biases, norm scales and other 1-D tensors (per layer: the trunk's scanned params
 carry a leading layer axis), global-norm clipping at 1.0, a linear warm-up from 0 then a
-half-cycle cosine down to `min_lr_ratio` of the peak. Groups are (regex, learning-rate
+half-cycle cosine down to `min_lr_ratio` of the peak.
+
+Small params are updated packed (`Packing`): the params of at most `pack_max_size` elements
+that share a group, a weight-decay flag and a dtype are one flat vector to the optimizer, with
+one pair of Adam moments. Adam and the clipping are elementwise, so the update is the same (up
+to the global norm's order of summation); XLA builds a few kernels for them instead of about
+five per param, which was 40 % of the tiny train step's 4,669 CPU kernels (benchmarks/RESULTS.md). Groups are (regex, learning-rate
 multiplier) pairs matched in order against '/'-joined param paths (e.g. Sonata, the trunk and the
 new heads at different rates); a frozen group gets `optax.set_to_zero()`: no update and no Adam
 moments, which is how DRS-VPT keeps DINOv2 fixed (`DinoV2(frozen=True)` also stops gradients
@@ -12,12 +18,14 @@ at the encoder's output).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import re
-from typing import Any, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 FROZEN = "frozen"
@@ -37,6 +45,7 @@ class OptimConfig:
   clip_norm: float = 1.0
   groups: tuple[tuple[str, float], ...] = ()  # (regex, lr multiplier), first match wins
   frozen: tuple[str, ...] = (r"^encoder/",)  # regexes of frozen params
+  pack_max_size: int = 65536  # params of at most this many elements are packed (0: none)
 
 
 def param_path(path) -> str:
@@ -96,15 +105,111 @@ def group_labels(params: Any, config: OptimConfig) -> Any:
   return param_labels(params, rules, "default")
 
 
-def make_optimizer(config: OptimConfig, params: Any
-                   ) -> tuple[optax.GradientTransformation, dict[str, optax.Schedule]]:
-  """(optimizer, {group: learning-rate schedule}) for a params tree."""
+class Packing(NamedTuple):
+  """Where each param sits in the optimizer's tree: {"vectors": {name: flat vector},
+  "leaves": the other params, nested by path}. A vector concatenates the raveled params of one
+  (group label, weight decay, dtype); `slots` holds per param leaf (vector name, offset) or
+  (None, path)."""
+  treedef: Any
+  slots: tuple[tuple[str | None, Any], ...]
+  shapes: tuple[tuple[int, ...], ...]
+
+  def pack(self, tree: Any, combine: Callable = None) -> dict:
+    """The optimizer's tree of a params-shaped tree; `combine(parts)` makes a vector of its
+    params (default: concatenate them raveled)."""
+    combine = combine or (lambda parts: jnp.concatenate([jnp.ravel(x) for x in parts]))
+    parts, leaves = collections.defaultdict(list), {}
+    for x, (name, where) in zip(self.treedef.flatten_up_to(tree), self.slots):
+      if name is None:
+        _insert(leaves, where, x)
+      else:
+        parts[name].append(x)
+    vectors = {name: combine(p) for name, p in parts.items()}
+    return ({"vectors": vectors} if vectors else {}) | ({"leaves": leaves} if leaves else {})
+
+  def unpack(self, packed: dict) -> Any:
+    """The params-shaped tree of an optimizer's tree (slices of the vectors)."""
+    out = []
+    for (name, where), shape in zip(self.slots, self.shapes):
+      if name is None:
+        out.append(_lookup(packed["leaves"], where))
+      else:
+        size = int(np.prod(shape))
+        out.append(packed["vectors"][name][where:where + size].reshape(shape))
+    return self.treedef.unflatten(out)
+
+
+def _insert(tree: dict, path: str, x: Any) -> None:
+  *parents, last = path.split("/")
+  for k in parents:
+    tree = tree.setdefault(k, {})
+  tree[last] = x
+
+
+def _lookup(tree: dict, path: str) -> Any:
+  for k in path.split("/"):
+    tree = tree[k]
+  return tree
+
+
+def make_packing(params: Any, labels: Any, decays: Any, max_size: int,
+                 separate: Sequence[str] = ()) -> Packing:
+  """Pack the params of at most max_size elements, except frozen ones and those whose path
+  matches a regex of `separate` (the sharding rules: a packed vector is replicated)."""
+  separate = [re.compile(r) for r in separate]
+  flat, treedef = jax.tree_util.tree_flatten_with_path(params)
+  offsets, slots = collections.Counter(), []
+  for (path, x), label, decays_ in zip(flat, treedef.flatten_up_to(labels),
+                                       treedef.flatten_up_to(decays)):
+    p, size = param_path(path), int(np.prod(x.shape))
+    if label == FROZEN or size > max_size or any(rx.search(p) for rx in separate):
+      slots.append((None, p))
+      continue
+    name = f"{label}_{'decay' if decays_ else 'no_decay'}_{jnp.dtype(x.dtype).name}"
+    slots.append((name, offsets[name]))
+    offsets[name] += size
+  return Packing(treedef, tuple(slots), tuple(tuple(x.shape) for _, x in flat))
+
+
+class PackedTransformation(NamedTuple):
+  """An optax transformation of params trees that runs `inner` on their packed form."""
+  init: Callable
+  update: Callable
+  inner: optax.GradientTransformation
+  packing: Packing
+
+
+def packed(inner: optax.GradientTransformation, packing: Packing) -> PackedTransformation:
+  def init(params):
+    return inner.init(packing.pack(params))
+
+  def update(grads, state, params=None):
+    packed_params = None if params is None else packing.pack(params)
+    updates, state = inner.update(packing.pack(grads), state, packed_params)
+    return packing.unpack(updates), state
+
+  return PackedTransformation(init, update, inner, packing)
+
+
+def global_norm(tx: PackedTransformation, grads: Any) -> jax.Array:
+  """The gradient's global norm, over the packed tree as the clipping sees it: XLA shares the
+  packing's concatenations, where a norm per param would cost a reduction kernel each."""
+  return optax.tree.norm(tx.packing.pack(grads))
+
+
+def make_optimizer(config: OptimConfig, params: Any, separate: Sequence[str] = ()
+                   ) -> tuple[PackedTransformation, dict[str, optax.Schedule]]:
+  """(optimizer, {group: learning-rate schedule}) for a params tree (arrays or abstract).
+
+  separate: regexes of params that keep their own Adam moments (the sharding rules' regexes,
+  so that those moments are sharded as their params)."""
   schedules = {"default": schedule(config)} | {
       f"group_{i}": schedule(config, m) for i, (_, m) in enumerate(config.groups)}
-  mask = decay_mask(params)
+  labels, decays = group_labels(params, config), decay_mask(params)
+  packing = make_packing(params, labels, decays, config.pack_max_size, separate)
   adamw = lambda lr: optax.adamw(lr, b1=config.b1, b2=config.b2,
-                                 weight_decay=config.weight_decay, mask=mask)
+                                 weight_decay=config.weight_decay, mask=packing.pack(decays, all))
   transforms = {name: adamw(lr) for name, lr in schedules.items()} | {FROZEN: optax.set_to_zero()}
-  tx = optax.chain(optax.clip_by_global_norm(config.clip_norm),
-                   optax.multi_transform(transforms, group_labels(params, config)))
-  return tx, schedules
+  inner = optax.chain(optax.clip_by_global_norm(config.clip_norm),
+                      optax.multi_transform(transforms, packing.pack(labels, lambda p: p[0])))
+  return packed(inner, packing), schedules

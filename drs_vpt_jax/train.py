@@ -40,7 +40,7 @@ from drs_vpt_jax.data.sources import make_source
 from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder, worst_case_caps
 from drs_vpt_jax.models.vit import normalize
-from drs_vpt_jax.optim import OptimConfig, make_optimizer
+from drs_vpt_jax.optim import OptimConfig, PackedTransformation, global_norm, make_optimizer
 from drs_vpt_jax.utils import cli
 from drs_vpt_jax.utils.config import replace_nested
 from drs_vpt_jax.utils.progress import Progress
@@ -129,7 +129,7 @@ def make_train_step(model, tx, schedule, loss_config, gt_starts=None):
       return losses.total_loss(out, batch, loss_config)
 
     (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-    grad_norm = optax.tree.norm(grads)
+    grad_norm = global_norm(tx, grads)
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)  # the NaN guard: skip, keep the state
     updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
@@ -297,16 +297,17 @@ def make_state(params: Any, tx: optax.GradientTransformation, rng: jax.Array) ->
           "opt_state": jax.jit(tx.init)(params), "rng": jax.random.key_data(rng)}
 
 
-def state_shardings(state: dict, tx: optax.GradientTransformation, mesh,
+def state_shardings(state: dict, tx: PackedTransformation, mesh,
                     rules) -> dict:
   """NamedShardings of the train state: params by the FSDP rules, each Adam moment as its
-  param (optax.tree_map_params), counters and the RNG replicated."""
+  param (optax.tree_map_params; a packed vector of small params replicated, `optim.Packing`),
+  counters and the RNG replicated."""
   replicated = NamedSharding(mesh, P())
   params = parallel.param_sharding(state["params"], mesh, rules)
   masked = lambda x: isinstance(x, optax.MaskedNode)  # a leaf outside its parameter group
-  opt_state = optax.tree_map_params(tx, lambda x, s: x if masked(x) else s, state["opt_state"],
-                                    params, transform_non_params=lambda _: replicated,
-                                    is_leaf=masked)
+  opt_state = optax.tree_map_params(tx.inner, lambda x, s: x if masked(x) else s,
+                                    state["opt_state"], tx.packing.pack(params, lambda _: replicated),
+                                    transform_non_params=lambda _: replicated, is_leaf=masked)
   return {"step": replicated, "params": params, "opt_state": opt_state, "rng": replicated}
 
 
@@ -317,7 +318,8 @@ def build_training(cfg, model_config: drs_vpt.DRSVPTConfig, mesh, params: Any):
   cannot partition run in shard_map over the mesh)."""
   model = drs_vpt.DRSVPT(model_config)
   loss_config = replace_nested(losses.LossConfig(), cfg.loss)
-  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params,
+                                 separate=[regex for regex, _ in cfg.mesh.rules])
   rng = jax.random.fold_in(jax.random.key(cfg.seed), 1)
   state = jax.eval_shape(lambda p: make_state(p, tx, rng), params) if isinstance(
       jax.tree.leaves(params)[0], jax.ShapeDtypeStruct) else make_state(params, tx, rng)

@@ -33,15 +33,17 @@ def hosts_batch(cfg, model_config, shards) -> dict:
   return jax.tree.map(lambda *x: np.concatenate(x), *batches)
 
 
-def small_setup(batch_size: int = 2):
-  """(config, model config, fresh train state, un-jitted train step)."""
+def small_setup(batch_size: int = 2, rules=()):
+  """(config, model config, fresh train state, un-jitted train step); the params that the
+  sharding rules [(regex, axis)] match keep their own Adam moments (optim.make_optimizer)."""
   from drs_vpt_jax import losses, train
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
   from drs_vpt_jax.utils.config import replace_nested
   cfg, model_config = small_config(batch_size)
   params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
-  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params,
+                                 separate=[regex for regex, _ in rules])
   state = train.make_state(params, tx, jax.random.key(1))
   step = train.make_train_step(drs_vpt.DRSVPT(model_config), tx, schedules["default"],
                                losses.LossConfig())

@@ -63,3 +63,47 @@ def test_clipping_bounds_the_global_norm():
   clipped, _ = clip.update(g, clip.init(g))
   assert abs(float(optax.tree.norm(clipped)) - 1.0) < 1e-6
   tx.update(g, tx.init({"w": jnp.zeros(4)}), {"w": jnp.zeros(4)})
+
+
+def test_packing_round_trips_and_keeps_big_frozen_and_separate_params_apart():
+  from drs_vpt_jax.optim import make_packing
+  c = OptimConfig(groups=((r"^sonata/", 0.1),))
+  labels, decays = group_labels(PARAMS, c), decay_mask(PARAMS)
+  packing = make_packing(PARAMS, labels, decays, max_size=16, separate=(r"^scan_head/.*kernel$",))
+  tree = jax.tree.map(lambda x: jnp.arange(x.size, dtype=x.dtype).reshape(x.shape) + x.size,
+                      PARAMS)
+  packed = packing.pack(tree)
+  # Frozen (encoder), too big (fc1's 64-element stacked kernel, sonata's 36) or separate
+  # (scan_head kernel): their own leaves. The rest: one vector per (group, decay, dtype).
+  assert sorted(packed["vectors"]) == ["default_no_decay_float32"]
+  # fc1's stacked bias, norm1's scale, scale_token and the decoder's bias: none decays.
+  assert packed["vectors"]["default_no_decay_float32"].size == 16 + 8 + 4 + 4
+  assert set(packed["leaves"]) == {"encoder", "trunk", "sonata", "scan_head"}
+  assert "bias" not in packed["leaves"]["scan_head"]["decoder"]
+  for x, y in zip(jax.tree.leaves(packing.unpack(packed)), jax.tree.leaves(tree)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_packed_updates_equal_per_param_updates():
+  """Three AdamW steps with groups, weight decay, freezing and clipping: packing every small
+  param changes only the global norm's order of summation (float32: 1e-6 relative)."""
+  rng = np.random.default_rng(0)
+  params = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), PARAMS)
+  c = OptimConfig(lr=1e-2, warmup_steps=1, total_steps=10, groups=((r"^sonata/", 0.1),),
+                  clip_norm=1.0)
+  results = []
+  for size in (0, 1 << 16):
+    tx, _ = make_optimizer(OptimConfig(**{**c.__dict__, "pack_max_size": size}), params)
+    p, state = params, tx.init(params)
+    for step in range(3):
+      grads = jax.tree.map(lambda x: jnp.sin(x * (step + 1)) * 3.0, p)
+      updates, state = jax.jit(tx.update)(grads, state, p)
+      p = optax.apply_updates(p, updates)
+    results.append((p, state))
+  (p0, s0), (p1, s1) = results
+  assert len(jax.tree.leaves(s1)) < len(jax.tree.leaves(s0))  # packed: fewer moments
+  for x, y in zip(jax.tree.leaves(p0), jax.tree.leaves(p1)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+  frozen = params["encoder"]["blocks_0"]["attn"]["qkv"]["kernel"]
+  np.testing.assert_array_equal(np.asarray(p1["encoder"]["blocks_0"]["attn"]["qkv"]["kernel"]),
+                                np.asarray(frozen))

@@ -139,7 +139,8 @@ SHARDED = textwrap.dedent("""
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
   from drs_vpt_jax.utils.config import replace_nested
   # Both hosts' batches of the two-process run (4 each): the one-device reference of all three.
-  cfg, model_config, state, step = small_setup(batch_size=4)
+  rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
+  cfg, model_config, state, step = small_setup(batch_size=4, rules=rules)
   batch = hosts_batch(cfg, model_config, [0, 1])
   one_step = jax.jit(step)
   one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
@@ -152,8 +153,8 @@ SHARDED = textwrap.dedent("""
   unchanged = all(bool(jnp.array_equal(a, b)) for a, b in
                   zip(jax.tree.leaves(s_nan["params"]), jax.tree.leaves(state["params"])))
   mesh = parallel.make_mesh(data=4, fsdp=2)
-  rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
-  tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), state["params"])
+  tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), state["params"],
+                         separate=[regex for regex, _ in rules])
   shard = train.state_shardings(state, tx, mesh, rules)  # Adam's moments sharded as their params
   sharded_params = sum(s.spec != P() for s in jax.tree.leaves(shard["params"]))
   sharded_moments = sum(s.spec != P() for s in jax.tree.leaves(shard["opt_state"]))

@@ -93,7 +93,8 @@ def accumulate_normal_equations(T: Array, points: Array, level: PyramidLevel, K:
   """The IRLS system of one level at T, summed over blocks of points (one element)."""
   chunk = config.points_per_chunk(points.shape[0])
   points, level = pad_points(points, level, chunk)
-  if config.chunk_size is None:
+  # One block (N <= the CPU block) is the same program on every platform: traced once.
+  if config.chunk_size is None and chunk < points.shape[0]:
     return by_platform(
         T, points, level, K, cpu=functools.partial(_summed_blocks, chunk=chunk, config=config),
         default=functools.partial(_summed_blocks, chunk=points.shape[0], config=config))
