@@ -21,6 +21,14 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 HANG_GUARD_S = 3600
 
 
+def traced_as_training():
+  """A one-device CPU mesh to trace a gradient under, as train.py traces its step: each
+  `utils.platform.by_platform` then traces its CPU branch only (without a mesh, autodiff
+  linearises every platform's branch: the tiny model's gradient traces in 17 s, not 8)."""
+  from drs_vpt_jax import parallel
+  return jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1]))
+
+
 # The scan pose head's output of the tiny checkpoint: KITTI's Velodyne mount (x forward, z up;
 # quaternion x, y, z, w of R_cam_velo) 0.27 m behind the camera, at scale 1. An untrained head
 # points anywhere, and where it puts the KITTI sweep out of view `register` rightly refuses.

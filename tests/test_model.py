@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import traced_as_training
 from drs_vpt_jax.align.loss import ReprojectionLossConfig, reprojection_loss
 from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.ptv3_host.prepare import build_scan, common_caps, pad_scan
@@ -106,7 +107,8 @@ def test_every_trainable_param_gets_a_gradient(params):
   images, K, _ = drs_vpt.example_inputs(TINY, batch=1, views=2, image_hw=(42, 56))
   scan = _batch([900], seed=3)
   T_gt = jnp.eye(4).at[:3, 3].set(jnp.asarray([0.05, -0.05, 4.1]))[None]
-  grads = jax.jit(jax.grad(_proxy_total_loss))(_visible(params), images, K, scan, T_gt)
+  with traced_as_training():
+    grads = jax.jit(jax.grad(_proxy_total_loss))(_visible(params), images, K, scan, T_gt)
   flat = jax.tree_util.tree_flatten_with_path(grads["params"])[0]
   dead = []
   for path, g in flat:  # in NumPy: an eager jnp reduction per leaf shape is a compile each

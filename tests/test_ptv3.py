@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import traced_as_training
 from drs_vpt_jax.convert import sonata as convert_sonata
 from drs_vpt_jax.models import ptv3
 from drs_vpt_jax.models.ptv3_host import structure as st
@@ -96,7 +97,8 @@ def test_every_parameter_gets_a_finite_nonzero_gradient(params):
                                       rngs={"dropout": jax.random.key(1)})
     return jnp.sum(jnp.sin(out))
 
-  grads = jax.jit(jax.grad(loss))(params)
+  with traced_as_training():
+    grads = jax.jit(jax.grad(loss))(params)
   for path, g in jax.tree_util.tree_flatten_with_path(grads)[0]:
     g = np.asarray(g)
     assert np.isfinite(g).all() and np.abs(g).max() > 0, jax.tree_util.keystr(path)
@@ -109,7 +111,9 @@ def test_remat_and_1088_variants_run():
     model = ptv3.Sonata(cfg)
     p = jax.jit(model.init)(jax.random.key(0), _feat(s, 1024), padded)["params"]
     assert p["out_proj"]["kernel"].shape[0] == cfg.upcast_channels
-    g = jax.jit(jax.grad(lambda p: jnp.sum(model.apply({"params": p}, _feat(s, 1024), padded)[0])))(p)
+    with traced_as_training():
+      g = jax.jit(jax.grad(lambda p: jnp.sum(model.apply({"params": p}, _feat(s, 1024),
+                                                         padded)[0])))(p)
     assert np.isfinite(np.asarray(jax.tree.leaves(g)[0])).all()
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.special import erf
 
+from conftest import traced_as_training
 from drs_vpt_jax.models.trunk import Trunk, TrunkConfig
 
 CONFIG = TrunkConfig(dim=32, depth=6, heads=4, image_dim=24, point_dim=20, taps=(1, 3))
@@ -150,7 +151,8 @@ def test_remat_policies_give_the_same_gradient(setup):
     def f(p):
       out = Trunk(cfg).apply(p, images, points, valid, log_scale)
       return sum(jnp.sum(h**2) for h in out.image_hooks) + jnp.sum(out.points**2)
-    return jax.jit(jax.grad(f))(params)
+    with traced_as_training():
+      return jax.jit(jax.grad(f))(params)
 
   ref = loss(CONFIG)
   for policy in ("full", "dots"):
