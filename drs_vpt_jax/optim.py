@@ -3,17 +3,18 @@
 As MapAnything V1's recipe (reference note 4.1): AdamW with betas (0.9, 0.95) and weight decay
 0.05 except on biases, norm scales and other 1-D tensors (per layer: the trunk's scanned params
 carry a leading layer axis), global-norm clipping at 1.0, a linear warm-up from 0 then a
-half-cycle cosine down to `min_lr_ratio` of the peak.
+half-cycle cosine down to `min_lr_ratio` of the peak. Groups are (regex, learning-rate
+multiplier) pairs matched in order against '/'-joined param paths (e.g. Sonata, the trunk and the
+new heads at different rates); a frozen group gets `optax.set_to_zero()`: no update and no Adam
+moments, which is how DRS-VPT keeps DINOv2 fixed (`DinoV2(frozen=True)` also stops gradients
+at the encoder's output).
 
 Small params are updated packed (`Packing`): the params of at most `pack_max_size` elements
 that share a group, a weight-decay flag and a dtype are one flat vector to the optimizer, with
 one pair of Adam moments. Adam and the clipping are elementwise, so the update is the same (up
 to the global norm's order of summation); XLA builds a few kernels for them instead of about
-five per param, which was 40 % of the tiny train step's 4,669 CPU kernels (benchmarks/RESULTS.md). Groups are (regex, learning-rate
-multiplier) pairs matched in order against '/'-joined param paths (e.g. Sonata, the trunk and the
-new heads at different rates); a frozen group gets `optax.set_to_zero()`: no update and no Adam
-moments, which is how DRS-VPT keeps DINOv2 fixed (`DinoV2(frozen=True)` also stops gradients
-at the encoder's output).
+five per param, which was 40 % of the tiny train step's 4,669 CPU kernels
+(benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
