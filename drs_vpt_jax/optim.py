@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import re
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 FROZEN = "frozen"
@@ -115,7 +115,7 @@ class Packing(NamedTuple):
   slots: tuple[tuple[str | None, Any], ...]
   shapes: tuple[tuple[int, ...], ...]
 
-  def pack(self, tree: Any, combine: Callable = None) -> dict:
+  def pack(self, tree: Any, combine: Callable | None = None) -> dict:
     """The optimizer's tree of a params-shaped tree; `combine(parts)` makes a vector of its
     params (default: concatenate them raveled)."""
     combine = combine or (lambda parts: jnp.concatenate([jnp.ravel(x) for x in parts]))
@@ -135,7 +135,7 @@ class Packing(NamedTuple):
       if name is None:
         out.append(_lookup(packed["leaves"], where))
       else:
-        size = int(np.prod(shape))
+        size = math.prod(shape)
         out.append(packed["vectors"][name][where:where + size].reshape(shape))
     return self.treedef.unflatten(out)
 
@@ -162,7 +162,7 @@ def make_packing(params: Any, labels: Any, decays: Any, max_size: int,
   offsets, slots = collections.Counter(), []
   for (path, x), label, decays_ in zip(flat, treedef.flatten_up_to(labels),
                                        treedef.flatten_up_to(decays)):
-    p, size = param_path(path), int(np.prod(x.shape))
+    p, size = param_path(path), math.prod(x.shape)
     if label == FROZEN or size > max_size or any(rx.search(p) for rx in separate):
       slots.append((None, p))
       continue

@@ -113,8 +113,9 @@ def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_ro
 
 
 def make_train_step(model, tx: PackedTransformation, schedule, loss_config, gt_starts=None):
-  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (fraction, max_rot_deg, max_trans_m) starts that
-  fraction of the refinements near the ground truth instead of at the head's pose."""
+  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (fraction, max_rot_deg,
+  max_trans_m) starts that fraction of the refinements near the ground truth instead of at the
+  head's pose."""
   def step(state, batch):
     rng, dropout = jax.random.split(jax.random.wrap_key_data(state["rng"]))
     starts = {}
