@@ -5,14 +5,18 @@ r"""Speed of the Gauss-Newton alignment on this machine; prints one JSON object.
 For each thread setting (1 thread pinned to one core, then all cores), K (scan points) and
 batch size, a fresh worker process (so earlier cases' memory cannot slow later ones) measures,
 with D = 24 channels and a 392x518 finest map (levels 1/4, 1/2, 1):
-  - iter_ms: one GN iteration at the finest level (linearise, IRLS, solve, update), median;
+  - iter_ms: one GN iteration at the finest level (linearise, IRLS, solve, update), median,
+    as the refinement runs it (on CPU the fused normal equations, align/fused.py);
+  - iter_ms_xla: the same iteration on XLA's ops (`AlignConfig(fused_cpu=False)`);
   - refine_ms: the full 3-level x 5-iteration refinement, median;
-  - flops and bytes per iteration from XLA's cost analysis (XLA counts a gather's whole
+  - flops and bytes per iteration of the XLA path from XLA's cost analysis (it cannot see
+    into the fused custom call; XLA counts a gather's whole
     operand, so its bytes overstate the traffic), the compulsory traffic (points, point
     features and weights once, four feature taps and four confidence taps per point), and the
     fraction of the machine's bound, max(flops / peak, compulsory bytes / bandwidth) with both
     peaks measured here, that the median reaches;
-  - with --torch, the same iteration in PyTorch as PixLoc computes it, in the same process.
+  - with --torch, the same iteration in PyTorch as PixLoc computes it (benchmarks/pixloc_torch.py),
+    in the same process, and the speed-ups of both JAX paths over it.
 """
 
 from __future__ import annotations
@@ -79,10 +83,12 @@ def _worker(args) -> dict:
         xi, ok, _ = align.gn_step(T, P, level, K, 0.0, config)
         return geo.matmul(geo.se3_exp(xi), T), ok
 
+      xla = dataclasses.replace(config, fused_cpu=False)
       step = jax.jit(jax.vmap(iteration))
+      step_xla = jax.jit(jax.vmap(lambda *a: iteration(*a, config=xla)))
       step_args = (T0, p.points, fine, K_fine)
       # XLA counts a loop body once, so count the same arithmetic without point blocking.
-      one_block = dataclasses.replace(config, chunk_size=n)
+      one_block = dataclasses.replace(xla, chunk_size=n)
       cost = jax.jit(jax.vmap(lambda *a: iteration(*a, config=one_block))).lower(
           *step_args).compile().cost_analysis()
       cost = cost[0] if isinstance(cost, list) else cost
@@ -91,6 +97,8 @@ def _worker(args) -> dict:
       row = {
           "batch": batch, "points": n,
           "iter_ms": float(np.median(iter_times)), "iter_ms_min": float(iter_times.min()),
+          "iter_ms_xla": _median_ms(lambda: step_xla(*step_args)[0].block_until_ready(),
+                                    args.reps),
           "refine_ms": _median_ms(
               lambda: refine(T0, p.points, p.levels, p.K).T_cam_scan.block_until_ready(),
               max(3, args.reps // 4)),
@@ -104,6 +112,7 @@ def _worker(args) -> dict:
       if args.torch:
         row["torch_iter_ms"] = _torch_iter_ms(p, step_args, args.reps, args.threads)
         row["speedup_vs_torch"] = row["torch_iter_ms"] / row["iter_ms"]
+        row["speedup_vs_torch_xla"] = row["torch_iter_ms"] / row["iter_ms_xla"]
       rows.append(row)
       print(json.dumps(row), file=sys.stderr, flush=True)
   return {"threads": args.threads, "bounds": bounds, "rows": rows}

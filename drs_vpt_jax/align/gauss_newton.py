@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from drs_vpt_jax import geometry as geo
+from drs_vpt_jax.align import fused
 from drs_vpt_jax.align.residuals import NormalEquations, linearize, normal_equations
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.align.solver import damped_step
@@ -49,6 +50,9 @@ class AlignConfig:
   # On a single-threaded CPU, map is 1.6x faster at batch 8 x 20k points (XLA:CPU's batched
   # gathers are slow); with 2 threads vmap is 1.1-1.3x faster, as on GPU/TPU (RESULTS.md).
   batch_mode: str = "vmap"
+  # The normal equations in one fused pass on CPU (align/fused.py: a C++ kernel through XLA's
+  # FFI, built on first use; float32, not differentiated). False: XLA's ops everywhere.
+  fused_cpu: bool = True
 
   def __post_init__(self):
     if self.batch_mode not in ("map", "vmap"):
@@ -90,7 +94,16 @@ def pad_points(points: Array, level: PyramidLevel, multiple: int
 
 def accumulate_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array,
                                 config: AlignConfig) -> NormalEquations:
-  """The IRLS system of one level at T, summed over blocks of points (one element)."""
+  """The IRLS system of one level at T (one element): fused on CPU (align/fused.py), else
+  summed over blocks of points."""
+  reference = functools.partial(_blocked_normal_equations, config=config)
+  if fused.applies(config, T.dtype):
+    return fused.normal_equations(T, points, level, K, config, reference)
+  return reference(T, points, level, K)
+
+
+def _blocked_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array,
+                              config: AlignConfig) -> NormalEquations:
   chunk = config.points_per_chunk(points.shape[0])
   points, level = pad_points(points, level, chunk)
   # One block (N <= the CPU block) is the same program on every platform: traced once.

@@ -1,0 +1,312 @@
+// The IRLS normal equations of one pyramid level in one pass over the points: an XLA FFI
+// handler for CPU (drs_vpt_jax/align/fused.py builds and registers it).
+//
+// Per point the math of residuals.linearize + residuals.normal_equations, in float32 as
+// there: transform, project, bilinear taps of features and confidences, the six D-reductions
+// |r|^2, g_u.g_u, g_u.g_v, g_v.g_v, g_u.r, g_v.r, the robust weight, then the 21 + 6 sums of
+// H = sum w A^T (G^T G) A and g = -sum w A^T G^T r, the cost and the count, accumulated in
+// float64. No [N, D] intermediate is written. Points that do not count contribute nothing;
+// the rules are residuals.py's (in view, positive finite weight, finite reductions).
+//
+// Leading dimensions of the inputs are batch dimensions (vmap's "broadcast_all"):
+//   T [..., 4, 4], points [..., N, 3], point_features [..., N, D], point_weights [..., N],
+//   image_features [..., H, W, D], image_weights [..., H, W], K [..., 3, 3]
+//   -> H [..., 6, 6], g [..., 6], cost [...], num_valid [...] (int32).
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kPrefetch = 16;  // points ahead whose feature taps are prefetched
+constexpr int64_t kTaskPoints = 4096;  // points per task of the thread pool
+
+enum Robust : int32_t { kL2 = 0, kCauchy = 1, kBarron = 2, kHuber = 3 };
+
+struct Kernel {
+  int32_t kind;
+  float scale;
+  float alpha;
+
+  // (rho(s), rho'(s)) as align/robust.py computes them.
+  void operator()(float s, float* rho, float* drho) const {
+    const float c2 = scale * scale;
+    if (kind == kL2 || (kind == kBarron && alpha == 2.0f)) {
+      *rho = s;
+      *drho = 1.0f;
+    } else if (kind == kCauchy || (kind == kBarron && alpha == 0.0f)) {
+      const float x = s / (2.0f * c2);
+      *rho = 2.0f * c2 * std::log1p(x);
+      *drho = 1.0f / (1.0f + x);
+    } else if (kind == kBarron) {
+      const float b = std::fmax(std::fabs(alpha - 2.0f), 1e-7f);
+      const float a = std::fabs(alpha) > 1e-7f ? alpha : 1e-7f;
+      const float base = s / (c2 * b) + 1.0f;
+      *rho = 2.0f * c2 * b / a * (std::pow(base, a / 2.0f) - 1.0f);
+      *drho = std::pow(base, a / 2.0f - 1.0f);
+    } else {  // Huber on |r| with threshold `scale`
+      if (s <= c2) {
+        *rho = s;
+        *drho = 1.0f;
+      } else {
+        const float root = std::sqrt(s);
+        *rho = 2.0f * scale * root - c2;
+        *drho = scale / root;
+      }
+    }
+  }
+};
+
+// The inputs of a batch of elements, and the handler's attributes.
+struct Problem {
+  const float *T, *points, *point_features, *point_weights, *image_features, *image_weights, *K;
+  int64_t n, h, w, d;
+  float border, min_depth;
+  Kernel robust;
+};
+
+struct Sums {
+  double H[6][6] = {};
+  double g[6] = {};
+  double cost = 0.0;
+  int32_t count = 0;
+
+  void Add(const Sums& o) {
+    for (int k = 0; k < 6; ++k) {
+      for (int l = k; l < 6; ++l) H[k][l] += o.H[k][l];
+      g[k] += o.g[k];
+    }
+    cost += o.cost;
+    count += o.count;
+  }
+};
+
+// The sums over points [begin, end) of element b.
+void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* out) {
+  const int64_t d = pr.d, w = pr.w, h = pr.h;
+  const float* T = pr.T + 16 * b;
+  const float* points = pr.points + 3 * pr.n * b;
+  const float* pf = pr.point_features + pr.n * d * b;
+  const float* pw = pr.point_weights + pr.n * b;
+  const float* features = pr.image_features + h * w * d * b;
+  const float* weights = pr.image_weights + h * w * b;
+  const float* K = pr.K + 9 * b;
+  const float fx = K[0], cx = K[2], fy = K[4], cy = K[5];
+  const float border = pr.border, min_depth = pr.min_depth;
+  const float u_max = static_cast<float>(w - 1) - border;
+  const float v_max = static_cast<float>(h - 1) - border;
+  const std::vector<float> zeros(d, 0.0f);
+  const auto camera = [&](int64_t j, float p[3]) {  // p = R P + t, as geometry.transform
+    const float* P = points + 3 * j;
+    for (int i = 0; i < 3; ++i) {
+      p[i] = P[0] * T[4 * i] + P[1] * T[4 * i + 1] + P[2] * T[4 * i + 2] + T[4 * i + 3];
+    }
+  };
+  for (int64_t j = begin; j < end; ++j) {
+    if (j + kPrefetch < end) {  // the taps of a later point: the map is larger than the caches
+      float q[3];
+      camera(j + kPrefetch, q);
+      const float zq = std::fmax(q[2], min_depth);
+      const float uq = std::fmin(std::fmax(q[0] / zq * fx + cx, 0.0f), static_cast<float>(w - 1));
+      const float vq = std::fmin(std::fmax(q[1] / zq * fy + cy, 0.0f), static_cast<float>(h - 1));
+      const float* row = features + (static_cast<int64_t>(vq) * w + static_cast<int64_t>(uq)) * d;
+      for (int64_t k = 0; k < 2 * d; k += 16) {
+        __builtin_prefetch(row + k);
+        __builtin_prefetch(row + w * d + k);
+      }
+    }
+    float p[3];
+    camera(j, p);
+    const float zc = std::fmax(p[2], min_depth);
+    const float u = p[0] / zc * fx + cx, v = p[1] / zc * fy + cy;
+    if (!(p[2] > min_depth && u >= border && u <= u_max && v >= border && v <= v_max)) continue;
+
+    const float x0f = std::floor(u), y0f = std::floor(v);
+    const float ax = u - x0f, ay = v - y0f;
+    const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+    const float* tap[4];
+    float conf[4];
+    for (int k = 0; k < 4; ++k) {  // 00, 10, 01, 11 as (dx, dy); outside the map: zero
+      const int64_t x = x0 + (k & 1), y = y0 + (k >> 1);
+      const bool inside = x >= 0 && x < w && y >= 0 && y < h;
+      tap[k] = inside ? features + (y * w + x) * d : zeros.data();
+      conf[k] = inside ? weights[y * w + x] : 0.0f;
+    }
+    const float c_top = conf[0] + ax * (conf[1] - conf[0]);
+    const float c_bottom = conf[2] + ax * (conf[3] - conf[2]);
+    const float weight = pw[j] * (c_top + ay * (c_bottom - c_top));
+    if (!(weight > 0.0f) || !std::isfinite(weight)) continue;
+
+    const float* f = pf + d * j;
+    float sq = 0, guu = 0, guv = 0, gvv = 0, bu = 0, bv = 0;
+#pragma omp simd reduction(+ : sq, guu, guv, gvv, bu, bv)
+    for (int64_t c = 0; c < d; ++c) {
+      const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
+      const float top = f00 + ax * (f10 - f00);
+      const float bottom = f01 + ax * (f11 - f01);
+      const float r = f[c] - (top + ay * (bottom - top));
+      const float gu = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
+      const float gv = bottom - top;
+      sq += r * r;
+      guu += gu * gu;
+      guv += gu * gv;
+      gvv += gv * gv;
+      bu += gu * r;
+      bv += gv * r;
+    }
+    // du/dxi: [du/dp', p' x (du/dp' rows)] for the left update (residuals.uv_jacobian).
+    const float iz = 1.0f / zc;
+    const float a_u[3] = {fx * iz, 0.0f, -fx * p[0] * iz * iz};
+    const float a_v[3] = {0.0f, fy * iz, -fy * p[1] * iz * iz};
+    float Au[6], Av[6];
+    for (int i = 0; i < 3; ++i) {
+      Au[i] = a_u[i];
+      Av[i] = a_v[i];
+    }
+    Au[3] = p[1] * a_u[2] - p[2] * a_u[1];
+    Au[4] = p[2] * a_u[0] - p[0] * a_u[2];
+    Au[5] = p[0] * a_u[1] - p[1] * a_u[0];
+    Av[3] = p[1] * a_v[2] - p[2] * a_v[1];
+    Av[4] = p[2] * a_v[0] - p[0] * a_v[2];
+    Av[5] = p[0] * a_v[1] - p[1] * a_v[0];
+    float a_sum = 0.0f;
+    for (int i = 0; i < 6; ++i) a_sum += Au[i] + Av[i];
+    if (!std::isfinite(sq + guu + gvv + guv + bu + bv) || !std::isfinite(a_sum)) continue;
+
+    float rho, drho;
+    pr.robust(sq, &rho, &drho);
+    const double wr = static_cast<double>(weight * drho);
+    const double muu = wr * guu, muv = wr * guv, mvv = wr * gvv;
+    const double eu = wr * bu, ev = wr * bv;
+    for (int k = 0; k < 6; ++k) {
+      const double hu = muu * Au[k] + muv * Av[k], hv = muv * Au[k] + mvv * Av[k];
+      for (int l = k; l < 6; ++l) out->H[k][l] += hu * Au[l] + hv * Av[l];
+      out->g[k] -= eu * Au[k] + ev * Av[k];
+    }
+    out->cost += static_cast<double>(weight * rho);
+    out->count += 1;
+  }
+}
+
+// Tasks of kTaskPoints points of one element, run by the caller and by up to
+// `helpers` threads of XLA's intra-op pool. A task's sums do not depend on which thread ran
+// it, and they are added in task order: the result is the same for any number of threads.
+// A helper that starts after the work is gone returns without touching the inputs; the caller
+// waits only for helpers that hold a task, so a pool busy elsewhere cannot deadlock it.
+struct Work {
+  Problem problem;
+  int64_t tasks_per_element, num_tasks;
+  std::vector<Sums> sums;
+  std::atomic<int64_t> next{0};
+  std::atomic<int64_t> active{0};
+  std::mutex mutex;
+  std::condition_variable done;
+
+  void Run() {
+    for (;;) {
+      active.fetch_add(1);
+      const int64_t t = next.fetch_add(1);
+      if (t < num_tasks) {
+        const int64_t b = t / tasks_per_element, begin = (t % tasks_per_element) * kTaskPoints;
+        Accumulate(problem, b, begin, std::min(begin + kTaskPoints, problem.n), &sums[t]);
+      }
+      if (active.fetch_sub(1) == 1) {
+        std::lock_guard<std::mutex> lock(mutex);
+        done.notify_all();
+      }
+      if (t >= num_tasks) return;
+    }
+  }
+};
+
+int64_t Product(ffi::Span<const int64_t> dims, size_t from, size_t to) {
+  int64_t p = 1;
+  for (size_t i = from; i < to; ++i) p *= dims[i];
+  return p;
+}
+
+ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
+                               ffi::Buffer<ffi::F32> points, ffi::Buffer<ffi::F32> point_features,
+                               ffi::Buffer<ffi::F32> point_weights,
+                               ffi::Buffer<ffi::F32> image_features,
+                               ffi::Buffer<ffi::F32> image_weights, ffi::Buffer<ffi::F32> K,
+                               float border, float min_depth, int32_t robust_kind,
+                               float robust_scale, float robust_alpha,
+                               ffi::ResultBuffer<ffi::F32> H, ffi::ResultBuffer<ffi::F32> g,
+                               ffi::ResultBuffer<ffi::F32> cost,
+                               ffi::ResultBuffer<ffi::S32> num_valid) {
+  const auto pdims = points.dimensions();
+  const auto fdims = image_features.dimensions();
+  const size_t rank = pdims.size();
+  if (rank < 2 || pdims[rank - 1] != 3 || fdims.size() != rank + 1 ||
+      point_features.dimensions()[rank - 1] != fdims[rank]) {
+    return ffi::Error::InvalidArgument(
+        "normal_equations: expected points [..., N, 3], point_features [..., N, D] and "
+        "image_features [..., H, W, D] with the same batch dimensions");
+  }
+  const int64_t batch = Product(pdims, 0, rank - 2), n = pdims[rank - 2];
+  auto work = std::make_shared<Work>();
+  work->problem = Problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
+                          point_weights.typed_data(), image_features.typed_data(),
+                          image_weights.typed_data(), K.typed_data(), n, fdims[rank - 2],
+                          fdims[rank - 1], fdims[rank], border, min_depth,
+                          Kernel{robust_kind, robust_scale, robust_alpha}};
+  work->tasks_per_element = std::max<int64_t>(1, (n + kTaskPoints - 1) / kTaskPoints);
+  work->num_tasks = batch * work->tasks_per_element;
+  work->sums.resize(work->num_tasks);
+  const int64_t helpers = std::min(pool.num_threads(), work->num_tasks) - 1;
+  for (int64_t i = 0; i < helpers; ++i) pool.Schedule([work] { work->Run(); });
+  work->Run();
+  {
+    std::unique_lock<std::mutex> lock(work->mutex);
+    work->done.wait(lock, [&] { return work->active.load() == 0; });
+  }
+  for (int64_t b = 0; b < batch; ++b) {
+    Sums sums;
+    for (int64_t t = 0; t < work->tasks_per_element; ++t) {
+      sums.Add(work->sums[b * work->tasks_per_element + t]);
+    }
+    float* Hb = H->typed_data() + 36 * b;
+    for (int k = 0; k < 6; ++k) {
+      for (int l = 0; l < 6; ++l) {
+        Hb[6 * k + l] = static_cast<float>(k <= l ? sums.H[k][l] : sums.H[l][k]);
+      }
+      g->typed_data()[6 * b + k] = static_cast<float>(sums.g[k]);
+    }
+    cost->typed_data()[b] = static_cast<float>(sums.cost);
+    num_valid->typed_data()[b] = sums.count;
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DrsVptNormalEquations, NormalEquationsImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // T
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // points
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // point_features
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // point_weights
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // image_features
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // image_weights
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // K
+                                  .Attr<float>("border")
+                                  .Attr<float>("min_depth")
+                                  .Attr<int32_t>("robust_kind")
+                                  .Attr<float>("robust_scale")
+                                  .Attr<float>("robust_alpha")
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // H
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // g
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // cost
+                                  .Ret<ffi::Buffer<ffi::S32>>());  // num_valid

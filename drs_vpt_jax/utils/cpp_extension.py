@@ -1,0 +1,84 @@
+"""C++ sources of XLA FFI handlers, compiled into shared libraries on first use.
+
+`load(source)` compiles `source` with the machine's C++ compiler (`$CXX`, else c++ or g++:
+Debian's g++ package on a fresh machine) against jaxlib's FFI headers and returns the loaded
+library. Libraries are cached under `$DRS_VPT_JAX_FFI_CACHE` (default
+~/.cache/drs_vpt_jax/ffi), keyed by the source, the compiler's version, the flags, jaxlib's
+version and the CPU model (the code is built for the host CPU, -march=native), so a changed
+source or toolchain rebuilds, and two processes building at once both end with a whole file
+(each writes its own temporary file and renames it into place).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno",
+         "-fopenmp-simd")
+
+
+class BuildError(RuntimeError):
+  """No C++ compiler, or it failed (the message carries its output)."""
+
+
+def compiler() -> str:
+  """The C++ compiler: $CXX, else c++ or g++ on PATH."""
+  for name in (os.environ.get("CXX"), "c++", "g++"):
+    if name and shutil.which(name):
+      return shutil.which(name)
+  raise BuildError("no C++ compiler found (set $CXX, or install one: apt-get install g++)")
+
+
+def _cpu_model() -> str:
+  try:
+    with open("/proc/cpuinfo") as f:
+      return next((line for line in f if line.startswith(("model name", "flags"))), "")
+  except OSError:
+    return platform.processor()
+
+
+@functools.cache
+def _toolchain_key(cxx: str) -> str:
+  import jaxlib
+  version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+  return "\n".join([version, " ".join(FLAGS), jaxlib.__version__, _cpu_model()])
+
+
+def library_path(source: str) -> str:
+  """Where the library built from `source` is cached (it may not exist yet)."""
+  cxx = compiler()
+  with open(source, "rb") as f:
+    digest = hashlib.sha256(f.read() + _toolchain_key(cxx).encode()).hexdigest()[:16]
+  root = os.path.expanduser(os.environ.get("DRS_VPT_JAX_FFI_CACHE", "~/.cache/drs_vpt_jax/ffi"))
+  name = os.path.splitext(os.path.basename(source))[0]
+  return os.path.join(root, f"{name}-{digest}.so")
+
+
+def build(source: str) -> str:
+  """The path of the compiled library of `source`, compiling it if it is not cached."""
+  import jax
+  path = library_path(source)
+  if os.path.exists(path):
+    return path
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fd, tmp = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
+  os.close(fd)
+  cmd = [compiler(), *FLAGS, "-I", jax.ffi.include_dir(), source, "-o", tmp]
+  run = subprocess.run(cmd, capture_output=True, text=True)
+  if run.returncode:
+    os.unlink(tmp)
+    raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{run.stderr[-3000:]}")
+  os.replace(tmp, path)
+  return path
+
+
+def load(source: str) -> ctypes.CDLL:
+  """The library of `source`, built if needed (BuildError when it cannot be)."""
+  return ctypes.CDLL(build(source))
