@@ -124,10 +124,11 @@ def test_without_a_compiler_the_xla_path_is_used_with_a_warning(monkeypatch, tmp
   monkeypatch.setenv("DRS_VPT_JAX_FFI_CACHE", str(tmp_path))
   monkeypatch.setenv("CXX", "")
   monkeypatch.setattr(shutil, "which", lambda name: None)
+  register = lambda: cpp_extension.register_cpu_targets.__wrapped__(fused.SOURCE, ())
   with pytest.warns(UserWarning, match="no C.. compiler found"):
-    assert not fused.available.__wrapped__()
-  monkeypatch.setenv("DRS_VPT_JAX_FUSED", "0")
-  assert not fused.available.__wrapped__()
+    assert not register()
+  monkeypatch.setenv("DRS_VPT_JAX_FFI", "0")
+  assert not register()
 
 
 def test_library_cache_is_keyed_by_the_source(monkeypatch, tmp_path):

@@ -2,12 +2,12 @@
 
 `normal_equations(T, points, level, K, config, reference)` equals `reference` (the XLA path:
 `residuals.linearize` then `residuals.normal_equations`, summed over point blocks) to float32
-rounding. On CPU it is one XLA FFI custom call to the C++ handler in `normal_equations.cc`,
+rounding. On CPU it is one XLA FFI custom call to the C++ handler in `kernels/normal_equations.cc`,
 which reads each point's four feature taps once and keeps only the 21 + 6 sums of H and g, the
 cost and the count: no [N, D] intermediate, no per-operation launches. On other platforms, and
 where the handler cannot be built (no C++ compiler; a warning says so once), it is `reference`.
 
-Derivatives are `reference`'s: a custom JVP whose rule is `jax.jvp(reference)`, so forward and
+Derivatives are `reference`'s (`utils.platform.cpu_kernel_or_reference`), so forward and
 reverse mode (the unrolled refinement's training gradient) are unchanged; only evaluations
 that are not differentiated take the fused pass.
 """
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import os
-import warnings
 from typing import Callable
 
 import jax
@@ -25,29 +24,19 @@ import numpy as np
 
 from drs_vpt_jax.align.residuals import NormalEquations
 from drs_vpt_jax.utils import cpp_extension
-from drs_vpt_jax.utils.platform import by_platform
+from drs_vpt_jax.utils.platform import cpu_kernel_or_reference
 
 Array = jax.Array
 
-SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "normal_equations.cc")
+SOURCE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "kernels",
+                      "normal_equations.cc")
 TARGET = "drs_vpt_normal_equations"
 ROBUST_KINDS = {"l2": 0, "cauchy": 1, "barron": 2, "huber": 3}  # normal_equations.cc's enum
 
 
-@functools.cache
 def available() -> bool:
-  """Whether the CPU handler is built and registered with XLA (built on the first call).
-  $DRS_VPT_JAX_FUSED=0 turns it off."""
-  if os.environ.get("DRS_VPT_JAX_FUSED", "1") == "0":
-    return False
-  try:
-    library = cpp_extension.load(SOURCE)
-  except cpp_extension.BuildError as e:
-    warnings.warn(f"the fused Gauss-Newton kernel is not available, using XLA's ops: {e}")
-    return False
-  jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.DrsVptNormalEquations),
-                              platform="cpu")
-  return True
+  """Whether the CPU handler is built and registered with XLA (built on the first call)."""
+  return cpp_extension.register_cpu_targets(SOURCE, ((TARGET, "DrsVptNormalEquations"),))
 
 
 def applies(config, dtype) -> bool:
@@ -73,10 +62,5 @@ def normal_equations(T: Array, points: Array, level, K: Array, config,
                      reference: Callable[..., NormalEquations]) -> NormalEquations:
   """The IRLS system of one level at T (one element; shapes as `reference(T, points, level,
   K)`), fused on CPU; derivatives and other platforms by `reference`."""
-  @jax.custom_jvp
-  def system(T, points, level, K):
-    cpu = functools.partial(_ffi_normal_equations, config=config)
-    return by_platform(T, points, level, K, cpu=cpu, default=reference)
-
-  system.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
-  return system(T, points, level, K)
+  cpu = functools.partial(_ffi_normal_equations, config=config)
+  return cpu_kernel_or_reference(cpu, reference)(T, points, level, K)

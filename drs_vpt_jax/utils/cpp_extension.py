@@ -1,24 +1,29 @@
 """C++ sources of XLA FFI handlers, compiled into shared libraries on first use.
 
 `load(source)` compiles `source` with the machine's C++ compiler (`$CXX`, else c++ or g++:
-Debian's g++ package on a fresh machine) against jaxlib's FFI headers and returns the loaded
-library. Libraries are cached under `$DRS_VPT_JAX_FFI_CACHE` (default
-~/.cache/drs_vpt_jax/ffi), keyed by the source, the compiler's version, the flags, jaxlib's
-version and the CPU model (the code is built for the host CPU, -march=native), so a changed
-source or toolchain rebuilds, and two processes building at once both end with a whole file
-(each writes its own temporary file and renames it into place).
+Debian's g++ package on a fresh machine) against jaxlib's FFI headers and the headers beside
+it, and returns the loaded library; `register_cpu_targets` also registers its handlers with
+XLA, or warns once and returns False where it cannot be built (callers then use XLA's ops).
+Libraries are cached under `$DRS_VPT_JAX_FFI_CACHE` (default ~/.cache/drs_vpt_jax/ffi), keyed
+by the source and the headers beside it, the compiler's version, the flags, jaxlib's version
+and the CPU model (the code is built for the host CPU, -march=native), so a changed source or
+toolchain rebuilds, and two processes building at once both end with a whole file (each
+writes its own temporary file and renames it into place). $DRS_VPT_JAX_FFI=0 turns the
+handlers off.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
+import glob
 import hashlib
 import os
 import platform
 import shutil
 import subprocess
 import tempfile
+import warnings
 
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno",
          "-fopenmp-simd")
@@ -54,8 +59,11 @@ def _toolchain_key(cxx: str) -> str:
 def library_path(source: str) -> str:
   """Where the library built from `source` is cached (it may not exist yet)."""
   cxx = compiler()
-  with open(source, "rb") as f:
-    digest = hashlib.sha256(f.read() + _toolchain_key(cxx).encode()).hexdigest()[:16]
+  digest = hashlib.sha256(_toolchain_key(cxx).encode())
+  for path in [source] + sorted(glob.glob(os.path.join(os.path.dirname(source), "*.h"))):
+    with open(path, "rb") as f:
+      digest.update(f.read())
+  digest = digest.hexdigest()[:16]
   root = os.path.expanduser(os.environ.get("DRS_VPT_JAX_FFI_CACHE", "~/.cache/drs_vpt_jax/ffi"))
   name = os.path.splitext(os.path.basename(source))[0]
   return os.path.join(root, f"{name}-{digest}.so")
@@ -70,7 +78,8 @@ def build(source: str) -> str:
   os.makedirs(os.path.dirname(path), exist_ok=True)
   fd, tmp = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
   os.close(fd)
-  cmd = [compiler(), *FLAGS, "-I", jax.ffi.include_dir(), source, "-o", tmp]
+  cmd = [compiler(), *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(source), source,
+         "-o", tmp]
   run = subprocess.run(cmd, capture_output=True, text=True)
   if run.returncode:
     os.unlink(tmp)
@@ -82,3 +91,21 @@ def build(source: str) -> str:
 def load(source: str) -> ctypes.CDLL:
   """The library of `source`, built if needed (BuildError when it cannot be)."""
   return ctypes.CDLL(build(source))
+
+
+@functools.cache
+def register_cpu_targets(source: str, targets: tuple[tuple[str, str], ...]) -> bool:
+  """Build `source` and register its handlers ((XLA target name, symbol), ...) for CPU.
+  False, with a warning naming the cause, where it cannot be built or $DRS_VPT_JAX_FFI=0."""
+  if os.environ.get("DRS_VPT_JAX_FFI", "1") == "0":
+    return False
+  import jax
+  try:
+    library = load(source)
+  except BuildError as e:
+    warnings.warn(f"{os.path.basename(source)}: XLA's ops are used instead of its kernels: {e}")
+    return False
+  for target, symbol in targets:
+    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)),
+                                platform="cpu")
+  return True

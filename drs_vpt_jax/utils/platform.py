@@ -33,3 +33,15 @@ def by_platform(*args: Any, default: Callable, **branches: Callable) -> Any:
   if platform is None:
     return jax.lax.platform_dependent(*args, default=default, **branches)
   return branches.get(platform, default)(*args)
+
+
+def cpu_kernel_or_reference(cpu: Callable, reference: Callable) -> Callable:
+  """f(*args): `cpu` (a custom kernel) on CPU, `reference` elsewhere, with reference's
+  derivatives in forward and reverse mode (a custom JVP whose rule is jax.jvp(reference)):
+  only evaluations that are not differentiated run the kernel."""
+  @jax.custom_jvp
+  def f(*args):
+    return by_platform(*args, cpu=cpu, default=reference)
+
+  f.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
+  return f

@@ -1,5 +1,5 @@
 // The IRLS normal equations of one pyramid level in one pass over the points: an XLA FFI
-// handler for CPU (drs_vpt_jax/align/fused.py builds and registers it).
+// handler for CPU (drs_vpt_jax/align/fused.py registers it; utils/cpp_extension.py builds it).
 //
 // Per point the math of residuals.linearize + residuals.normal_equations, in float32 as
 // there: transform, project, bilinear taps of features and confidences, the six D-reductions
@@ -14,14 +14,11 @@
 //   -> H [..., 6, 6], g [..., 6], cost [...], num_valid [...] (int32).
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
-#include <memory>
-#include <mutex>
 #include <vector>
 
+#include "tasks.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -198,37 +195,6 @@ void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* 
   }
 }
 
-// Tasks of kTaskPoints points of one element, run by the caller and by up to
-// `helpers` threads of XLA's intra-op pool. A task's sums do not depend on which thread ran
-// it, and they are added in task order: the result is the same for any number of threads.
-// A helper that starts after the work is gone returns without touching the inputs; the caller
-// waits only for helpers that hold a task, so a pool busy elsewhere cannot deadlock it.
-struct Work {
-  Problem problem;
-  int64_t tasks_per_element, num_tasks;
-  std::vector<Sums> sums;
-  std::atomic<int64_t> next{0};
-  std::atomic<int64_t> active{0};
-  std::mutex mutex;
-  std::condition_variable done;
-
-  void Run() {
-    for (;;) {
-      active.fetch_add(1);
-      const int64_t t = next.fetch_add(1);
-      if (t < num_tasks) {
-        const int64_t b = t / tasks_per_element, begin = (t % tasks_per_element) * kTaskPoints;
-        Accumulate(problem, b, begin, std::min(begin + kTaskPoints, problem.n), &sums[t]);
-      }
-      if (active.fetch_sub(1) == 1) {
-        std::lock_guard<std::mutex> lock(mutex);
-        done.notify_all();
-      }
-      if (t >= num_tasks) return;
-    }
-  }
-};
-
 int64_t Product(ffi::Span<const int64_t> dims, size_t from, size_t to) {
   int64_t p = 1;
   for (size_t i = from; i < to; ++i) p *= dims[i];
@@ -255,27 +221,21 @@ ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
         "image_features [..., H, W, D] with the same batch dimensions");
   }
   const int64_t batch = Product(pdims, 0, rank - 2), n = pdims[rank - 2];
-  auto work = std::make_shared<Work>();
-  work->problem = Problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
-                          point_weights.typed_data(), image_features.typed_data(),
-                          image_weights.typed_data(), K.typed_data(), n, fdims[rank - 2],
-                          fdims[rank - 1], fdims[rank], border, min_depth,
-                          Kernel{robust_kind, robust_scale, robust_alpha}};
-  work->tasks_per_element = std::max<int64_t>(1, (n + kTaskPoints - 1) / kTaskPoints);
-  work->num_tasks = batch * work->tasks_per_element;
-  work->sums.resize(work->num_tasks);
-  const int64_t helpers = std::min(pool.num_threads(), work->num_tasks) - 1;
-  for (int64_t i = 0; i < helpers; ++i) pool.Schedule([work] { work->Run(); });
-  work->Run();
-  {
-    std::unique_lock<std::mutex> lock(work->mutex);
-    work->done.wait(lock, [&] { return work->active.load() == 0; });
-  }
+  const Problem problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
+                        point_weights.typed_data(), image_features.typed_data(),
+                        image_weights.typed_data(), K.typed_data(), n, fdims[rank - 2],
+                        fdims[rank - 1], fdims[rank], border, min_depth,
+                        Kernel{robust_kind, robust_scale, robust_alpha}};
+  // Tasks of kTaskPoints points of one element, added in task order (drs_vpt::RunTasks).
+  const int64_t per_element = std::max<int64_t>(1, (n + kTaskPoints - 1) / kTaskPoints);
+  std::vector<Sums> partial(batch * per_element);
+  drs_vpt::RunTasks(pool, batch * per_element, [&](int64_t t) {
+    const int64_t begin = (t % per_element) * kTaskPoints;
+    Accumulate(problem, t / per_element, begin, std::min(begin + kTaskPoints, n), &partial[t]);
+  });
   for (int64_t b = 0; b < batch; ++b) {
     Sums sums;
-    for (int64_t t = 0; t < work->tasks_per_element; ++t) {
-      sums.Add(work->sums[b * work->tasks_per_element + t]);
-    }
+    for (int64_t t = 0; t < per_element; ++t) sums.Add(partial[b * per_element + t]);
     float* Hb = H->typed_data() + 36 * b;
     for (int k = 0; k < 6; ++k) {
       for (int l = 0; l < 6; ++l) {
