@@ -8,7 +8,8 @@ Prints JSON with
   - FLOPs of one `full` forward at 4 views of 392 x 518 (H x W) and a scan of about --points
     level-0 voxels, from XLA's cost analysis of the lowered program with every loop removed
     (`drs_vpt.for_cost_analysis`: a loop body would be counted once), without the alignment; the
-    scan is benchmarks/ptv3.py's densely sampled room surface;
+    scan is benchmarks/ptv3.py's densely sampled room surface; Sonata's xCPE both dense (as XLA
+    counts it) and over the neighbours that exist (`sparse_conv.cpe_flops`: what a CPU runs);
   - the `tiny` preset's forward (with the 3 x 5 alignment) and forward + backward times: median
     ms over --reps after compilation, 2 views of 168 x 224 and 2,000 raw points.
 """
@@ -53,7 +54,7 @@ def _flops(config, num_voxels: int) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from drs_vpt_jax.models import drs_vpt
+  from drs_vpt_jax.models import drs_vpt, sparse_conv
   from drs_vpt_jax.models.ptv3 import Sonata
   from drs_vpt_jax.models.ptv3_host.prepare import prepare_batch
   from drs_vpt_jax.models.trunk import Trunk
@@ -81,6 +82,9 @@ def _flops(config, num_voxels: int) -> dict:
   sonata = gflops(lambda q, s: Sonata(c.sonata).apply({"params": q}, s["feat"][0],
                                                       jax.tree.map(lambda x: x[0], s))[0],
                   p["sonata"], scan)
+  cpe_dense, cpe_existing = sparse_conv.cpe_flops(
+      [np.asarray(scan[f"neighbours_{s}"][0]) for s in range(len(c.sonata.depths))],
+      c.sonata.channels, c.sonata.depths)
   t = config.num_point_tokens
   trunk = gflops(lambda q, im, pt: Trunk(c.trunk).apply(
       {"params": q}, im, pt, jnp.ones((1, t), bool), jnp.zeros(1)), p["trunk"],
@@ -91,6 +95,9 @@ def _flops(config, num_voxels: int) -> dict:
           "point_tokens": t, "gflops_forward": total,
           "gflops_by_part": {"encoder": encoder, "sonata": sonata, "trunk": trunk,
                              "heads_fusion_pyramids": total - encoder - sonata - trunk},
+          # On CPU (float32) the xCPE multiplies only the neighbours that exist.
+          "gflops_sonata_cpe": {"dense": cpe_dense / 1e9, "existing_neighbours": cpe_existing / 1e9},
+          "gflops_sonata_on_cpu": sonata - (cpe_dense - cpe_existing) / 1e9,
           "lower_s": time.perf_counter() - start}
 
 

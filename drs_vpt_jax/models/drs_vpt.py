@@ -86,10 +86,12 @@ class DRSVPTConfig:
 
 def for_cost_analysis(config: DRSVPTConfig) -> DRSVPTConfig:
   """The same function without loops (XLA's cost analysis counts a loop body once):
-  unblocked attention everywhere and the trunk's scans unrolled."""
+  unblocked attention everywhere and the trunk's scans unrolled; Sonata's xCPE in its dense
+  form (XLA cannot see into the CPU kernel; `sparse_conv.cpe_flops` counts what it does)."""
   big = 1 << 30
   return dataclasses.replace(
-      config, query_block=big, sonata=dataclasses.replace(config.sonata, query_block=big),
+      config, query_block=big,
+      sonata=dataclasses.replace(config.sonata, query_block=big, sparse_cpe=False),
       trunk=dataclasses.replace(config.trunk, query_block=big, scan_unroll=True))
 
 

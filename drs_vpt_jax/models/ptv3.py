@@ -23,8 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drs_vpt_jax.models import sparse_conv
 from drs_vpt_jax.models.attention import dot_product_attention
-from drs_vpt_jax.utils.platform import by_platform
+from drs_vpt_jax.utils.platform import by_platform, cpu_kernel_or_reference
 
 Array = jax.Array
 NUM_ORDERS = 4
@@ -44,6 +45,9 @@ class PTv3Config:
   dtype: jnp.dtype = jnp.float32  # compute dtype of matmuls; params and norms stay float32
   query_block: int = 256  # CPU attention blocking (models/attention.py)
   attention: str = "auto"  # models/attention.py: the kernel follows the compile platform
+  # The xCPE convolution on CPU over the neighbours that exist (models/sparse_conv.py, float32);
+  # False: the dense [N, 27 C] form everywhere.
+  sparse_cpe: bool = True
 
   @property
   def upcast_channels(self) -> int:
@@ -90,14 +94,16 @@ class SubmConv(nn.Module):
   """Submanifold 3x3x3 convolution over the host-built 27-neighbour table (Sonata's xCPE conv).
 
   Params as nn.Dense over the [N, 27C] neighbour columns (kernel [27C, C_out], row k*C + c is
-  offset k, channel c; upstream's spconv weights convert to it). On CPUs one gather and one
-  matmul (fastest there); on accelerators 27 gathers and matmuls into one accumulator
+  offset k, channel c; upstream's spconv weights convert to it). On CPUs, float32, the
+  neighbours that exist only (`sparse_conv`, a C++ kernel; derivatives by the dense form), else
+  one gather and one matmul; on accelerators 27 gathers and matmuls into one accumulator
   (`utils.platform.by_platform`), which never materialises the [N, 27C] operand: at 65,536
   voxels and 384 channels that is 1.3 GiB in bf16 per block, which kept the `full` train step
   from fitting a 16 GiB TPU v5e.
   """
   features: int
   dtype: jnp.dtype = jnp.float32
+  sparse_cpu: bool = True  # float32 on CPU: only the neighbours that exist (models/sparse_conv.py)
 
   @nn.compact
   def __call__(self, x: Array, neighbours: Array) -> Array:
@@ -105,7 +111,10 @@ class SubmConv(nn.Module):
                         (neighbours.shape[1] * x.shape[1], self.features))
     bias = self.param("bias", nn.initializers.zeros, (self.features,))
     args = (x.astype(self.dtype), neighbours, kernel.astype(self.dtype), bias.astype(self.dtype))
-    return by_platform(*args, cpu=_conv_as_one_matmul, default=_conv_per_offset)
+    dense = lambda *a: by_platform(*a, cpu=_conv_as_one_matmul, default=_conv_per_offset)
+    if self.sparse_cpu and jnp.dtype(self.dtype) == jnp.float32 and sparse_conv.available():
+      return cpu_kernel_or_reference(sparse_conv.subm_conv_cpu, dense)(*args)
+    return dense(*args)
 
 
 class Block(nn.Module):
@@ -116,6 +125,7 @@ class Block(nn.Module):
   dtype: jnp.dtype
   query_block: int = 256
   attention: str = "auto"
+  sparse_cpe: bool = True
 
   @nn.compact
   def __call__(self, x: Array, valid: Array, neighbours: Array, gather: Array,
@@ -123,7 +133,7 @@ class Block(nn.Module):
     c = self.channels
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, name=name)
     x = x + _ln("cpe_norm")(dense(c, "cpe_linear")(
-        SubmConv(c, self.dtype, name="cpe_conv")(x, neighbours)))
+        SubmConv(c, self.dtype, self.sparse_cpe, name="cpe_conv")(x, neighbours)))
     # Serialized patch attention.
     qkv = dense(3 * c, "qkv")(_ln("norm1")(x))
     p, k = gather.shape
@@ -178,7 +188,7 @@ class Sonata(nn.Module):
       for i in range(c.depths[s]):
         slot = i % NUM_ORDERS
         x = block_cls(c.channels[s], c.heads[s], rates[b], c.mlp_ratio, c.dtype, c.query_block,
-                      c.attention, name=f"stage_{s}_block_{i}")(
+                      c.attention, c.sparse_cpe, name=f"stage_{s}_block_{i}")(
             x, valid, structure[f"neighbours_{s}"], structure[f"gather_{s}"][slot],
             structure[f"key_valid_{s}"][slot], structure[f"unpatch_{s}"][slot], deterministic)
         b += 1
