@@ -55,17 +55,23 @@ def host(coord: np.ndarray, grid: float, reps: int) -> dict:
           "stage_sizes": [x.size for x in s.stages], "caps": list(caps), "host_s": seconds}
 
 
-def encoder_worker(num_points: int, reps: int) -> dict:
+def encoder_inputs(coord: np.ndarray, grid: float):
+  """(structure, caps, padded device tables, random level-0 features) of one cloud."""
   import jax
   import jax.numpy as jnp
-  from drs_vpt_jax.models import ptv3
   from drs_vpt_jax.models.ptv3_host import structure as st
-  coord, grid = room(num_points)
   s = st.build_structure(coord, grid, st.order_permutations(0))
   caps = st.choose_bucket(s)
   padded = jax.tree.map(jnp.asarray, st.pad_structure(s, caps, len(coord)))
   feat = jnp.zeros((caps[0], 9)).at[:s.stages[0].size].set(
       jnp.asarray(np.random.default_rng(0).normal(size=(s.stages[0].size, 9)), jnp.float32))
+  return s, caps, padded, feat
+
+
+def encoder_worker(num_points: int, reps: int) -> dict:
+  import jax
+  from drs_vpt_jax.models import ptv3
+  s, caps, padded, feat = encoder_inputs(*room(num_points))
   model = ptv3.Sonata()
   params = jax.jit(model.init)(jax.random.key(0), feat, padded)["params"]
   fwd = jax.jit(lambda p, f, t: model.apply({"params": p}, f, t)[0])

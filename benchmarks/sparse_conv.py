@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ptv3 import room  # benchmarks/ptv3.py, next to this script
+from ptv3 import encoder_inputs, room  # benchmarks/ptv3.py, next to this script
 from timing import median_ms  # benchmarks/timing.py
 
 REAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "realdata")
@@ -107,15 +107,8 @@ def conv_rows(name: str, reps: int) -> list[dict]:
 def encoder_row(name: str, reps: int) -> dict:
   import dataclasses
   import jax
-  import jax.numpy as jnp
   from drs_vpt_jax.models import ptv3
-  from drs_vpt_jax.models.ptv3_host import structure as st
-  coord, grid = _cloud(name)
-  s = st.build_structure(coord, grid, st.order_permutations(0))
-  caps = st.choose_bucket(s)
-  padded = jax.tree.map(jnp.asarray, st.pad_structure(s, caps, len(coord)))
-  feat = jnp.zeros((caps[0], 9)).at[:s.stages[0].size].set(
-      jnp.asarray(np.random.default_rng(0).normal(size=(s.stages[0].size, 9)), jnp.float32))
+  s, caps, padded, feat = encoder_inputs(*_cloud(name))
   row = {"cloud": name, "voxels": s.stages[0].size, "caps": list(caps)}
   params, outputs = None, {}
   for sparse in (False, True):

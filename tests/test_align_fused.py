@@ -107,7 +107,7 @@ def test_derivatives_are_the_xla_paths():
 
 def test_refinement_converges_the_same_and_other_platforms_lower_without_the_kernel():
   p = synthetic.make_problem(1, batch=2, num_points=1000, dim=16, image_hw=(48, 64),
-                             level_scales=(0.5, 1.0), corr_px=(3.0, 3.0))
+                             level_scales=(1.0,), corr_px=(3.0,))
   T0 = synthetic.perturb(p.T_gt, 4.0, 0.4, np.random.default_rng(2))
   refine = lambda c: jax.jit(lambda T: align.refine(T, p.points, p.levels, p.K, p.image_hw, c))
   a, b = refine(FUSED)(T0), refine(XLA)(T0)

@@ -27,7 +27,8 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr int64_t kOffsets = 27;
-constexpr int64_t kTaskRows = 256;  // output rows per task, at least
+constexpr int64_t kTaskRows = 256;  // output rows per task, at least (but see kMinTaskRows)
+constexpr int64_t kMinTaskRows = 32;  // when there are fewer rows than threads x kTaskRows
 constexpr int64_t kTile = 6;        // gathered rows per register tile
 constexpr int64_t kWidth = 16;      // output channels per register tile (two 8-float vectors)
 
@@ -125,8 +126,10 @@ ffi::Error SubmConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
   }
   // Each task streams all 27 W_k [C, C_out] once and gathers about 1/3 of its rows per
   // offset: rows ~ 4 C_out balance the two (small C: the gathered block stays in cache; large
-  // C: the weights are read fewer times).
-  const int64_t task_rows = std::max(kTaskRows, 4 * c_out);
+  // C: the weights are read fewer times); but at least one task per thread where rows allow.
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  const int64_t task_rows = std::max<int64_t>(
+      kMinTaskRows, std::min(std::max(kTaskRows, 4 * c_out), (n + threads - 1) / threads));
   const int64_t per_element = std::max<int64_t>(1, (n + task_rows - 1) / task_rows);
   drs_vpt::RunTasks(pool, batch * per_element, [&](int64_t t) {
     const int64_t b = t / per_element, begin = (t % per_element) * task_rows;
