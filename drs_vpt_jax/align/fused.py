@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +25,9 @@ import numpy as np
 from drs_vpt_jax.align.residuals import NormalEquations
 from drs_vpt_jax.utils import cpp_extension
 from drs_vpt_jax.utils.platform import cpu_kernel_or_reference
+
+if TYPE_CHECKING:  # gauss_newton imports this module
+  from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
 
 Array = jax.Array
 
@@ -39,12 +42,13 @@ def available() -> bool:
   return cpp_extension.register_cpu_targets(SOURCE, ((TARGET, "DrsVptNormalEquations"),))
 
 
-def applies(config, dtype) -> bool:
+def applies(config: AlignConfig, dtype) -> bool:
   """Whether `normal_equations` can take the fused pass: float32, enabled, built."""
   return config.fused_cpu and jnp.dtype(dtype) == jnp.float32 and available()
 
 
-def _ffi_normal_equations(T: Array, points: Array, level, K: Array, config) -> NormalEquations:
+def _ffi_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array,
+                          config: AlignConfig) -> NormalEquations:
   batch = points.shape[:-2]
   f32 = lambda *shape: jax.ShapeDtypeStruct(batch + shape, jnp.float32)
   call = jax.ffi.ffi_call(TARGET, (f32(6, 6), f32(6), f32(), jax.ShapeDtypeStruct(batch, jnp.int32)),
@@ -58,8 +62,9 @@ def _ffi_normal_equations(T: Array, points: Array, level, K: Array, config) -> N
   return NormalEquations(H, g, cost, count)
 
 
-def normal_equations(T: Array, points: Array, level, K: Array, config,
-                     reference: Callable[..., NormalEquations]) -> NormalEquations:
+def normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array,
+                     config: AlignConfig, reference: Callable[..., NormalEquations]
+                     ) -> NormalEquations:
   """The IRLS system of one level at T (one element; shapes as `reference(T, points, level,
   K)`), fused on CPU; derivatives and other platforms by `reference`."""
   cpu = functools.partial(_ffi_normal_equations, config=config)
