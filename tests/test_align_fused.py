@@ -53,7 +53,7 @@ def _assert_close(a, b):
     x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
     assert np.all(np.isfinite(x)), name
     scale = np.abs(y).max(axis=tuple(range(1, y.ndim)), keepdims=True) if y.ndim > 1 else np.abs(y)
-    error = np.abs(x - y) / scale
+    error = np.abs(x - y) / np.maximum(scale, 1e-30)  # both zero where no point counts
     assert error.max() < 2e-5, (name, error.max())
   np.testing.assert_array_equal(np.asarray(a.num_valid), np.asarray(b.num_valid))
 
@@ -79,6 +79,14 @@ def test_fused_under_map_nested_vmap_and_one_element():
   nest = lambda x: x.reshape((2, 2) + x.shape[1:])
   nested = jax.jit(jax.vmap(jax.vmap(lambda *a: one(a))))(*jax.tree.map(nest, (T, P, level, K)))
   single = jax.jit(lambda *a: one(a))(*jax.tree.map(lambda x: x[1], (T, P, level, K)))
+  # Starts batched, maps shared (the classical mode's restarts), then both at once: the maps'
+  # batch dimensions of size 1 broadcast in the kernel.
+  per_start = lambda c: jax.vmap(lambda t, p, l, k: accumulate_normal_equations(t, p, l, k, c),
+                                 (0, None, None, None))
+  starts = jax.tree.map(lambda x: x[1], (P, level, K))
+  _assert_close(jax.jit(per_start(FUSED))(T, *starts), jax.jit(per_start(XLA))(T, *starts))
+  grid = lambda c: jax.vmap(per_start(c), (None, 0, 0, 0))
+  _assert_close(jax.jit(grid(FUSED))(T[:2], P, level, K), jax.jit(grid(XLA))(T[:2], P, level, K))
   _assert_close(mapped, ref)
   _assert_close(jax.tree.map(lambda x: x.reshape((4,) + x.shape[2:]), nested), ref)
   _assert_close(jax.tree.map(lambda x: x[None], single), jax.tree.map(lambda x: x[1:2], ref))

@@ -42,9 +42,10 @@ def available() -> bool:
   return cpp_extension.register_cpu_targets(SOURCE, ((TARGET, "DrsVptNormalEquations"),))
 
 
-def applies(config: AlignConfig, dtype) -> bool:
-  """Whether `normal_equations` can take the fused pass: float32, enabled, built."""
-  return config.fused_cpu and jnp.dtype(dtype) == jnp.float32 and available()
+def applies(config: AlignConfig, *operands) -> bool:
+  """Whether `normal_equations` can take the fused pass: every operand float32, enabled, built."""
+  return (config.fused_cpu and all(x.dtype == jnp.float32 for x in jax.tree.leaves(operands))
+          and available())
 
 
 def _ffi_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array,
@@ -52,7 +53,7 @@ def _ffi_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array
   batch = points.shape[:-2]
   f32 = lambda *shape: jax.ShapeDtypeStruct(batch + shape, jnp.float32)
   call = jax.ffi.ffi_call(TARGET, (f32(6, 6), f32(6), f32(), jax.ShapeDtypeStruct(batch, jnp.int32)),
-                          vmap_method="broadcast_all")
+                          vmap_method="expand_dims")  # shared maps are not copied
   robust = config.robust
   H, g, cost, count = call(
       T, points, level.point_features, level.point_weights, level.image_features,

@@ -97,7 +97,7 @@ def accumulate_normal_equations(T: Array, points: Array, level: PyramidLevel, K:
   """The IRLS system of one level at T (one element): fused on CPU (align/fused.py), else
   summed over blocks of points."""
   reference = functools.partial(_blocked_normal_equations, config=config)
-  if fused.applies(config, T.dtype):
+  if fused.applies(config, T, points, level, K):
     return fused.normal_equations(T, points, level, K, config, reference)
   return reference(T, points, level, K)
 

@@ -8,7 +8,8 @@
 // float64. No [N, D] intermediate is written. Points that do not count contribute nothing;
 // the rules are residuals.py's (in view, positive finite weight, finite reductions).
 //
-// Leading dimensions of the inputs are batch dimensions (vmap's "broadcast_all"):
+// Leading dimensions are batch dimensions (vmap's "expand_dims": an input's is the output's
+// size or 1, shared; drs_vpt::ElementIndex):
 //   T [..., 4, 4], points [..., N, 3], point_features [..., N, D], point_weights [..., N],
 //   image_features [..., H, W, D], image_weights [..., H, W], K [..., 3, 3]
 //   -> H [..., 6, 6], g [..., 6], cost [...], num_valid [...] (int32).
@@ -18,6 +19,7 @@
 #include <cstdint>
 #include <vector>
 
+#include "batch.h"
 #include "tasks.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -64,12 +66,14 @@ struct Kernel {
   }
 };
 
-// The inputs of a batch of elements, and the handler's attributes.
+// The inputs of a batch of elements, and the handler's attributes. index[i][b]: the element
+// of input i (in argument order) that batch element b reads (drs_vpt::ElementIndex).
 struct Problem {
   const float *T, *points, *point_features, *point_weights, *image_features, *image_weights, *K;
   int64_t n, h, w, d;
   float border, min_depth;
   Kernel robust;
+  std::vector<int64_t> index[7];
 };
 
 struct Sums {
@@ -91,13 +95,13 @@ struct Sums {
 // The sums over points [begin, end) of element b.
 void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* out) {
   const int64_t d = pr.d, w = pr.w, h = pr.h;
-  const float* T = pr.T + 16 * b;
-  const float* points = pr.points + 3 * pr.n * b;
-  const float* pf = pr.point_features + pr.n * d * b;
-  const float* pw = pr.point_weights + pr.n * b;
-  const float* features = pr.image_features + h * w * d * b;
-  const float* weights = pr.image_weights + h * w * b;
-  const float* K = pr.K + 9 * b;
+  const float* T = pr.T + 16 * pr.index[0][b];
+  const float* points = pr.points + 3 * pr.n * pr.index[1][b];
+  const float* pf = pr.point_features + pr.n * d * pr.index[2][b];
+  const float* pw = pr.point_weights + pr.n * pr.index[3][b];
+  const float* features = pr.image_features + h * w * d * pr.index[4][b];
+  const float* weights = pr.image_weights + h * w * pr.index[5][b];
+  const float* K = pr.K + 9 * pr.index[6][b];
   const float fx = K[0], cx = K[2], fy = K[4], cy = K[5];
   const float border = pr.border, min_depth = pr.min_depth;
   const float u_max = static_cast<float>(w - 1) - border;
@@ -117,9 +121,10 @@ void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* 
       const float uq = std::fmin(std::fmax(q[0] / zq * fx + cx, 0.0f), static_cast<float>(w - 1));
       const float vq = std::fmin(std::fmax(q[1] / zq * fy + cy, 0.0f), static_cast<float>(h - 1));
       const float* row = features + (static_cast<int64_t>(vq) * w + static_cast<int64_t>(uq)) * d;
+      const bool below = static_cast<int64_t>(vq) + 1 < h;  // the row of the lower taps
       for (int64_t k = 0; k < 2 * d; k += 16) {
         __builtin_prefetch(row + k);
-        __builtin_prefetch(row + w * d + k);
+        if (below) __builtin_prefetch(row + w * d + k);
       }
     }
     float p[3];
@@ -195,12 +200,6 @@ void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* 
   }
 }
 
-int64_t Product(ffi::Span<const int64_t> dims, size_t from, size_t to) {
-  int64_t p = 1;
-  for (size_t i = from; i < to; ++i) p *= dims[i];
-  return p;
-}
-
 ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
                                ffi::Buffer<ffi::F32> points, ffi::Buffer<ffi::F32> point_features,
                                ffi::Buffer<ffi::F32> point_weights,
@@ -213,27 +212,39 @@ ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
                                ffi::ResultBuffer<ffi::S32> num_valid) {
   const auto pdims = points.dimensions();
   const auto fdims = image_features.dimensions();
-  const size_t rank = pdims.size();
-  if (rank < 2 || pdims[rank - 1] != 3 || fdims.size() != rank + 1 ||
-      point_features.dimensions()[rank - 1] != fdims[rank]) {
+  const size_t fr = fdims.size();
+  const std::vector<int64_t> batch = drs_vpt::Leading(H->dimensions(), 2);
+  if (pdims.size() < 2 || pdims[pdims.size() - 1] != 3 || fr < 3 ||
+      point_features.dimensions()[point_features.dimensions().size() - 1] != fdims[fr - 1]) {
     return ffi::Error::InvalidArgument(
         "normal_equations: expected points [..., N, 3], point_features [..., N, D] and "
-        "image_features [..., H, W, D] with the same batch dimensions");
+        "image_features [..., H, W, D]");
   }
-  const int64_t batch = Product(pdims, 0, rank - 2), n = pdims[rank - 2];
-  const Problem problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
-                        point_weights.typed_data(), image_features.typed_data(),
-                        image_weights.typed_data(), K.typed_data(), n, fdims[rank - 2],
-                        fdims[rank - 1], fdims[rank], border, min_depth,
-                        Kernel{robust_kind, robust_scale, robust_alpha}};
+  const int64_t n = pdims[pdims.size() - 2];
+  Problem problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
+                  point_weights.typed_data(), image_features.typed_data(),
+                  image_weights.typed_data(), K.typed_data(), n, fdims[fr - 3], fdims[fr - 2],
+                  fdims[fr - 1], border, min_depth,
+                  Kernel{robust_kind, robust_scale, robust_alpha}};
+  const ffi::Span<const int64_t> dims[7] = {
+      T.dimensions(), pdims, point_features.dimensions(), point_weights.dimensions(), fdims,
+      image_weights.dimensions(), K.dimensions()};
+  const size_t minor[7] = {2, 2, 2, 1, 3, 2, 2};
+  for (int i = 0; i < 7; ++i) {
+    if (!drs_vpt::ElementIndex(dims[i], minor[i], batch, &problem.index[i])) {
+      return ffi::Error::InvalidArgument(
+          "normal_equations: an input's batch dimensions do not broadcast to the output's");
+    }
+  }
+  const int64_t num = drs_vpt::Count(batch);
   // Tasks of kTaskPoints points of one element, added in task order (drs_vpt::RunTasks).
   const int64_t per_element = std::max<int64_t>(1, (n + kTaskPoints - 1) / kTaskPoints);
-  std::vector<Sums> partial(batch * per_element);
-  drs_vpt::RunTasks(pool, batch * per_element, [&](int64_t t) {
+  std::vector<Sums> partial(num * per_element);
+  drs_vpt::RunTasks(pool, num * per_element, [&](int64_t t) {
     const int64_t begin = (t % per_element) * kTaskPoints;
     Accumulate(problem, t / per_element, begin, std::min(begin + kTaskPoints, n), &partial[t]);
   });
-  for (int64_t b = 0; b < batch; ++b) {
+  for (int64_t b = 0; b < num; ++b) {
     Sums sums;
     for (int64_t t = 0; t < per_element; ++t) sums.Add(partial[b * per_element + t]);
     float* Hb = H->typed_data() + 36 * b;

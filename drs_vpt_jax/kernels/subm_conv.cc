@@ -10,15 +10,17 @@
 // into a contiguous block, times W_k in a 6 x 16 register tile, added to the outputs. Tasks
 // own their output rows, so the result does not depend on the number of threads.
 //
-// Shapes: x [..., N, C], neighbours [..., N, 27] int32, kernel [..., 27 C, C_out],
-// bias [..., C_out] -> out [..., N, C_out]. The leading (batch) dimensions of each input hold
-// either the batch's element count or 1 (shared: vmap's "expand_dims" for unbatched weights).
+// Shapes: x [..., N, C], neighbours [..., N, 27] int32 (outside [0, N): none), kernel
+// [..., 27 C, C_out], bias [..., C_out] -> out [..., N, C_out]. Leading dimensions are batch
+// dimensions (vmap's "expand_dims": an input's is the output's size or 1, shared weights;
+// drs_vpt::ElementIndex).
 
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <vector>
 
+#include "batch.h"
 #include "tasks.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -101,28 +103,25 @@ void ConvRows(const Conv& cv, int64_t begin, int64_t end) {
   }
 }
 
-int64_t Leading(ffi::Span<const int64_t> dims, size_t minor) {
-  int64_t p = 1;
-  for (size_t i = 0; i + minor < dims.size(); ++i) p *= dims[i];
-  return p;
-}
-
 ffi::Error SubmConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
                         ffi::Buffer<ffi::S32> neighbours, ffi::Buffer<ffi::F32> kernel,
                         ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> out) {
   const auto xd = x.dimensions(), nd = neighbours.dimensions(), kd = kernel.dimensions();
-  if (xd.size() < 2 || nd.size() < 2 || kd.size() < 2 || nd[nd.size() - 1] != kOffsets) {
+  if (xd.size() < 2 || nd.size() < 2 || kd.size() < 2 || nd[nd.size() - 1] != kOffsets ||
+      nd[nd.size() - 2] != xd[xd.size() - 2] || kd[kd.size() - 2] != kOffsets * xd[xd.size() - 1]) {
     return ffi::Error::InvalidArgument("subm_conv: expected x [..., N, C], neighbours "
                                        "[..., N, 27], kernel [..., 27 C, C_out]");
   }
   const int64_t n = xd[xd.size() - 2], c = xd[xd.size() - 1], c_out = kd[kd.size() - 1];
-  const int64_t batch = Leading(xd, 2), nb = Leading(nd, 2), kb = Leading(kd, 2);
-  const int64_t bb = Leading(bias.dimensions(), 1);
-  if (nd[nd.size() - 2] != n || kd[kd.size() - 2] != kOffsets * c ||
-      (nb != batch && nb != 1) || (kb != batch && kb != 1) || (bb != batch && bb != 1)) {
-    return ffi::Error::InvalidArgument(
-        "subm_conv: neighbours must be [..., N, 27] and kernel [..., 27 C, C_out] for x "
-        "[..., N, C], with batch dimensions equal to x's or 1");
+  const std::vector<int64_t> batch = drs_vpt::Leading(out->dimensions(), 2);
+  std::vector<int64_t> index[4];  // x, neighbours, kernel, bias: the element each b reads
+  const ffi::Span<const int64_t> dims[4] = {xd, nd, kd, bias.dimensions()};
+  const size_t minor[4] = {2, 2, 2, 1};
+  for (int i = 0; i < 4; ++i) {
+    if (!drs_vpt::ElementIndex(dims[i], minor[i], batch, &index[i])) {
+      return ffi::Error::InvalidArgument(
+          "subm_conv: an input's batch dimensions do not broadcast to the output's");
+    }
   }
   // Each task streams all 27 W_k [C, C_out] once and gathers about 1/3 of its rows per
   // offset: rows ~ 4 C_out balance the two (small C: the gathered block stays in cache; large
@@ -131,13 +130,13 @@ ffi::Error SubmConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
   const int64_t task_rows = std::max<int64_t>(
       kMinTaskRows, std::min(std::max(kTaskRows, 4 * c_out), (n + threads - 1) / threads));
   const int64_t per_element = std::max<int64_t>(1, (n + task_rows - 1) / task_rows);
-  drs_vpt::RunTasks(pool, batch * per_element, [&](int64_t t) {
+  drs_vpt::RunTasks(pool, drs_vpt::Count(batch) * per_element, [&](int64_t t) {
     const int64_t b = t / per_element, begin = (t % per_element) * task_rows;
-    const Conv cv{x.typed_data() + b * n * c,
-                  neighbours.typed_data() + (nb == 1 ? 0 : b) * n * kOffsets,
-                  kernel.typed_data() + (kb == 1 ? 0 : b) * kOffsets * c * c_out,
-                  bias.typed_data() + (bb == 1 ? 0 : b) * c_out,
-                  out->typed_data() + b * n * c_out, n, c, c_out};
+    const Conv cv{x.typed_data() + index[0][b] * n * c,
+                  neighbours.typed_data() + index[1][b] * n * kOffsets,
+                  kernel.typed_data() + index[2][b] * kOffsets * c * c_out,
+                  bias.typed_data() + index[3][b] * c_out, out->typed_data() + b * n * c_out,
+                  n, c, c_out};
     ConvRows(cv, begin, std::min(begin + task_rows, n));
   });
   return ffi::Error::Success();

@@ -34,6 +34,7 @@ def subm_conv_cpu(x: Array, neighbours: Array, kernel: Array, bias: Array) -> Ar
   """x [N, C] float32, neighbours [N, 27] (outside [0, N): none), kernel [27 C, C_out],
   bias [C_out] -> [N, C_out]; batched by vmap."""
   out = jax.ShapeDtypeStruct(x.shape[:-1] + kernel.shape[-1:], jnp.float32)
+  # Under vmap, unbatched inputs (the weights) keep size-1 batch dimensions: no copies.
   return jax.ffi.ffi_call(TARGET, out, vmap_method="expand_dims")(
       x, neighbours.astype(jnp.int32), kernel, bias)
 

@@ -42,11 +42,14 @@ def compiler() -> str:
 
 
 def _cpu_model() -> str:
+  """The host CPU's model and feature flags (-march=native code runs only where they hold)."""
+  keys = ("model name", "flags", "Features", "CPU implementer", "CPU part")
   try:
     with open("/proc/cpuinfo") as f:
-      return next((line for line in f if line.startswith(("model name", "flags"))), "")
+      lines = {line.split(":")[0].strip(): line for line in f if line.startswith(keys)}
   except OSError:
-    return platform.processor()
+    return platform.processor() + platform.machine()
+  return "".join(lines.values()) + platform.machine()
 
 
 @functools.cache
@@ -84,6 +87,7 @@ def build(source: str) -> str:
   if run.returncode:
     os.unlink(tmp)
     raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{run.stderr[-3000:]}")
+  os.chmod(tmp, 0o755)  # mkstemp's 0600 would keep other users of a shared cache out
   os.replace(tmp, path)
   return path
 
@@ -102,7 +106,7 @@ def register_cpu_targets(source: str, targets: tuple[tuple[str, str], ...]) -> b
   import jax
   try:
     library = load(source)
-  except BuildError as e:
+  except (BuildError, OSError) as e:  # no compiler, a failed build, an unusable cache
     warnings.warn(f"{os.path.basename(source)}: XLA's ops are used instead of its kernels: {e}")
     return False
   for target, symbol in targets:
