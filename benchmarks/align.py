@@ -14,7 +14,9 @@ with D = 24 channels and a 392x518 finest map (levels 1/4, 1/2, 1):
     operand, so its bytes overstate the traffic), the compulsory traffic (points, point
     features and weights once, four feature taps and four confidence taps per point), and the
     fraction of the machine's bound, max(flops / peak, compulsory bytes / bandwidth) with both
-    peaks measured here, that the median reaches;
+    peaks measured here, that the XLA path's median reaches (`fraction_of_bound`; the fused
+    pass does less arithmetic than XLA counts, so for it only the memory bound is taken:
+    `fraction_of_memory_bound`);
   - with --torch, the same iteration in PyTorch as PixLoc computes it (benchmarks/pixloc_torch.py),
     in the same process, and the speed-ups of both JAX paths over it.
 """
@@ -108,7 +110,9 @@ def _worker(args) -> dict:
       }
       bound_s = max(row["flops_per_iter"] / (bounds["peak_gflops"] * 1e9),
                     row["compulsory_bytes_per_iter"] / (bounds["bandwidth_gbs"] * 1e9))
-      row["fraction_of_bound"] = bound_s / (row["iter_ms"] / 1e3)
+      row["fraction_of_bound"] = bound_s / (row["iter_ms_xla"] / 1e3)
+      row["fraction_of_memory_bound"] = (row["compulsory_bytes_per_iter"] / (
+          bounds["bandwidth_gbs"] * 1e9)) / (row["iter_ms"] / 1e3)
       if args.torch:
         row["torch_iter_ms"] = _torch_iter_ms(p, step_args, args.reps, args.threads)
         row["speedup_vs_torch"] = row["torch_iter_ms"] / row["iter_ms"]

@@ -67,7 +67,7 @@ def test_module_values_derivatives_and_platforms():
   """SubmConv takes the kernel on CPU; its gradients are the dense form's, bit for bit; GPU and
   TPU programs lower without it."""
   x, table, _, _ = _args(200, 256, 16, 16)
-  modules = [ptv3.SubmConv(16, sparse_cpu=flag) for flag in (True, False)]
+  modules = [ptv3.SubmConv(16, sparse_cpe=flag) for flag in (True, False)]
   params = modules[1].init(jax.random.key(0), x, table)
   outs = [jax.jit(m.apply)(params, x, table) for m in modules]
   _assert_close(outs[0], outs[1])

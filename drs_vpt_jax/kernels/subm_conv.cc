@@ -1,5 +1,5 @@
 // Submanifold 3x3x3 convolution over a neighbour table, touching only the neighbours that
-// exist: an XLA FFI handler for CPU (models/subm_conv.py registers it).
+// exist: an XLA FFI handler for CPU (models/sparse_conv.py registers it).
 //
 //   out[i] = bias + sum over offsets k with 0 <= nbr[i, k] < N of  x[nbr[i, k]] W_k,
 //   W_k = kernel[k C : (k + 1) C]  (the layout of models/ptv3.SubmConv's [27 C, C_out] kernel).

@@ -103,7 +103,7 @@ class SubmConv(nn.Module):
   """
   features: int
   dtype: jnp.dtype = jnp.float32
-  sparse_cpu: bool = True  # float32 on CPU: only the neighbours that exist (models/sparse_conv.py)
+  sparse_cpe: bool = True  # float32 on CPU: only the neighbours that exist (models/sparse_conv.py)
 
   @nn.compact
   def __call__(self, x: Array, neighbours: Array) -> Array:
@@ -112,7 +112,7 @@ class SubmConv(nn.Module):
     bias = self.param("bias", nn.initializers.zeros, (self.features,))
     args = (x.astype(self.dtype), neighbours, kernel.astype(self.dtype), bias.astype(self.dtype))
     dense = lambda *a: by_platform(*a, cpu=_conv_as_one_matmul, default=_conv_per_offset)
-    if self.sparse_cpu and jnp.dtype(self.dtype) == jnp.float32 and sparse_conv.available():
+    if self.sparse_cpe and jnp.dtype(self.dtype) == jnp.float32 and sparse_conv.available():
       return cpu_kernel_or_reference(sparse_conv.subm_conv_cpu, dense)(*args)
     return dense(*args)
 

@@ -6,7 +6,7 @@ it, and returns the loaded library; `register_cpu_targets` also registers its ha
 XLA, or warns once and returns False where it cannot be built (callers then use XLA's ops).
 Libraries are cached under `$DRS_VPT_JAX_FFI_CACHE` (default ~/.cache/drs_vpt_jax/ffi), keyed
 by the source and the headers beside it, the compiler's version, the flags, jaxlib's version
-and the CPU model (the code is built for the host CPU, -march=native), so a changed source or
+and the CPU's model and feature flags (the code is built for the host CPU, -march=native), so a changed source or
 toolchain rebuilds, and two processes building at once both end with a whole file (each
 writes its own temporary file and renames it into place). $DRS_VPT_JAX_FFI=0 turns the
 handlers off.
@@ -36,8 +36,9 @@ class BuildError(RuntimeError):
 def compiler() -> str:
   """The C++ compiler: $CXX, else c++ or g++ on PATH."""
   for name in (os.environ.get("CXX"), "c++", "g++"):
-    if name and shutil.which(name):
-      return shutil.which(name)
+    found = shutil.which(name) if name else None
+    if found:
+      return found
   raise BuildError("no C++ compiler found (set $CXX, or install one: apt-get install g++)")
 
 
@@ -59,9 +60,8 @@ def _toolchain_key(cxx: str) -> str:
   return "\n".join([version, " ".join(FLAGS), jaxlib.__version__, _cpu_model()])
 
 
-def library_path(source: str) -> str:
-  """Where the library built from `source` is cached (it may not exist yet)."""
-  cxx = compiler()
+def library_path(source: str, cxx: str) -> str:
+  """Where the library built from `source` by compiler `cxx` is cached (it may not exist yet)."""
   digest = hashlib.sha256(_toolchain_key(cxx).encode())
   for path in [source] + sorted(glob.glob(os.path.join(os.path.dirname(source), "*.h"))):
     with open(path, "rb") as f:
@@ -75,13 +75,14 @@ def library_path(source: str) -> str:
 def build(source: str) -> str:
   """The path of the compiled library of `source`, compiling it if it is not cached."""
   import jax
-  path = library_path(source)
+  cxx = compiler()
+  path = library_path(source, cxx)
   if os.path.exists(path):
     return path
   os.makedirs(os.path.dirname(path), exist_ok=True)
   fd, tmp = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
   os.close(fd)
-  cmd = [compiler(), *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(source), source,
+  cmd = [cxx, *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(source), source,
          "-o", tmp]
   run = subprocess.run(cmd, capture_output=True, text=True)
   if run.returncode:
