@@ -16,7 +16,7 @@ with D = 24 channels and a 392x518 finest map (levels 1/4, 1/2, 1):
     fraction of the machine's bound, max(flops / peak, compulsory bytes / bandwidth) with both
     peaks measured here, that the XLA path's median reaches (`fraction_of_bound`; the fused
     pass does less arithmetic than XLA counts, so for it only the memory bound is taken:
-    `fraction_of_memory_bound`);
+    `fraction_of_memory_bound`, above 1 where the data stay in cache);
   - with --torch, the same iteration in PyTorch as PixLoc computes it (benchmarks/pixloc_torch.py),
     in the same process, and the speed-ups of both JAX paths over it.
 """
