@@ -10,8 +10,13 @@ Implementations (`implementation=`):
     host compiling for a TPU topology gets the TPU kernel:
       tpu:   "splash", else "xla" where the batch does not divide over the mesh;
       cuda:  "cudnn" for bf16/fp16 inputs with head_dim <= 128 where cuDNN is present, else "xla";
-      cpu:   "blocked" when there are more than `query_block` queries, else "xla";
+      cpu:   "fused" for float32 where its C++ handler builds, else "blocked" when there are
+             more than `query_block` queries, else "xla";
   - "xla": jax.nn.dot_product_attention's XLA path;
+  - "fused": on CPU, one XLA FFI call per attention (`models/fused_attention.py`): the logits
+    of a block of queries stay in cache, 3-8x faster than "blocked" and about on par with or
+    faster than torch's fused CPU kernel (benchmarks/RESULTS.md); derivatives are those of the
+    path it replaces ("blocked" or "xla"), so a train step's program has no custom call;
   - "cudnn": cuDNN's fused flash attention (NVIDIA GPUs, bf16/fp16);
   - "splash": the Pallas TPU splash-attention kernel (`splash_attention`), the key mask given as
     segment ids; sequences padded to its 128-row blocks; `interpret=True` runs it on CPU;
@@ -34,10 +39,11 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
 
-from drs_vpt_jax.utils.platform import by_platform
+from drs_vpt_jax.models import fused_attention
+from drs_vpt_jax.utils.platform import by_platform, cpu_kernel_or_reference
 
 Array = jax.Array
-IMPLEMENTATIONS = ("auto", "xla", "cudnn", "splash", "blocked")
+IMPLEMENTATIONS = ("auto", "xla", "cudnn", "splash", "blocked", "fused")
 BATCH_AXES = ("data", "fsdp")  # the mesh axes of the batch (parallel.make_mesh)
 SPLASH_BLOCK = 128  # splash attention's sequence block
 
@@ -149,9 +155,17 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_mask: Array | None =
   if implementation not in IMPLEMENTATIONS:
     raise ValueError(f"attention implementation must be one of {IMPLEMENTATIONS}, "
                      f"got {implementation!r}")
-  cpu = (functools.partial(_blocked, block=query_block) if q.shape[1] > query_block else _xla)
+  blocked = (functools.partial(_blocked, block=query_block) if q.shape[1] > query_block
+             else _xla)
+  fused = lambda *a: _on_mesh(cpu_kernel_or_reference(fused_attention.attention_cpu, blocked),
+                              *a, batch_sharded=batch_sharded)
   splash = lambda *a: _on_mesh(splash_attention, *a, batch_sharded=batch_sharded)
+  if implementation == "fused" and not fused_attention.applies(q, k, v):
+    raise ValueError("attention implementation 'fused' needs float32 q, k, v and its C++ "
+                     f"handler built (got {q.dtype}; a build failure warns once)")
   if implementation == "auto":
+    cpu = fused if fused_attention.applies(q, k, v) else blocked
     return by_platform(q, k, v, key_mask, cpu=cpu, tpu=splash, cuda=_cuda_auto, default=_xla)
-  chosen = {"xla": _xla, "cudnn": _cudnn, "splash": splash, "blocked": cpu}[implementation]
+  chosen = {"xla": _xla, "cudnn": _cudnn, "splash": splash, "blocked": blocked,
+            "fused": fused}[implementation]
   return chosen(q, k, v, key_mask)

@@ -85,14 +85,14 @@ class DRSVPTConfig:
 
 
 def for_cost_analysis(config: DRSVPTConfig) -> DRSVPTConfig:
-  """The same function without loops (XLA's cost analysis counts a loop body once):
-  unblocked attention everywhere and the trunk's scans unrolled; Sonata's xCPE in its dense
-  form (XLA cannot see into the CPU kernel; `sparse_conv.cpe_flops` counts what it does)."""
-  big = 1 << 30
+  """The same function without loops or custom calls, whose FLOPs XLA's cost analysis would
+  count once or not at all: XLA's unblocked attention everywhere (not the blocked, fused CPU,
+  or TPU kernels), the trunk's scans unrolled and Sonata's xCPE in its dense form
+  (`sparse_conv.cpe_flops` counts what the CPU kernel does)."""
+  config = config.with_attention("xla")
   return dataclasses.replace(
-      config, query_block=big,
-      sonata=dataclasses.replace(config.sonata, query_block=big, sparse_cpe=False),
-      trunk=dataclasses.replace(config.trunk, query_block=big, scan_unroll=True))
+      config, sonata=dataclasses.replace(config.sonata, sparse_cpe=False),
+      trunk=dataclasses.replace(config.trunk, scan_unroll=True))
 
 
 PRESETS = {
