@@ -36,8 +36,15 @@ CHANNELS = (48, 96, 192, 384, 512)
 
 
 def _cloud(name: str) -> tuple[np.ndarray, float]:
+  """(points, grid size) of a named cloud: a shared KITTI sweep at 10 cm, the room, or the
+  scan of synthetic scene 0 at the pipeline's grid (`ptv3_host.prepare`)."""
   if name == "room":
     return room(5750)
+  if name == "synthetic":
+    from drs_vpt_jax.data import synthetic
+    from drs_vpt_jax.models.ptv3_host.grid_sample import adaptive_grid_size
+    points = synthetic.render_sample(0).points.astype(np.float64)
+    return points, adaptive_grid_size(points, True)
   points = np.fromfile(os.path.join(REAL, CLOUDS[name]), np.float32).reshape(-1, 4)[:, :3]
   return points.astype(np.float64), 0.1
 
