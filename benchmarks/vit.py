@@ -11,6 +11,8 @@ XLA query-blocked path is "blocked"), their ratios and largest error, and one la
 alone ([1, 1370, heads, 64]: the kernels against torch's `scaled_dot_product_attention`). Also
 the FLOPs of ViT-L/14 at 518 x 518 and 392 x 518 (H x W) from the jitted HLO cost analysis
 (XLA's unblocked attention: XLA counts a loop body once and cannot see into a custom call).
+Torch and the JAX paths are timed in turn within each repetition (`timing.interleaved_ms`),
+so a shared VM's drifting speed affects their ratio little.
 `--threads` sets torch's threads; set XLA's with XLA_FLAGS as above. Prints JSON.
 """
 
@@ -23,7 +25,7 @@ import platform
 import time
 
 import numpy as np
-from timing import median_ms  # benchmarks/timing.py, next to this script
+from timing import interleaved_ms  # benchmarks/timing.py, next to this script
 
 VARIANTS = {"S": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6),
             "L": dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16)}
@@ -37,15 +39,13 @@ def layer_attention(heads: int, impls: list[str], reps: int) -> dict:
   from drs_vpt_jax.models.attention import dot_product_attention
   rng = np.random.default_rng(0)
   q, k, v = (rng.normal(size=(1, 1370, heads, 64)).astype(np.float32) for _ in range(3))
-  row = {}
+  fns = {}
   for impl in impls:
     f = jax.jit(lambda q, k, v, impl=impl: dot_product_attention(q, k, v, implementation=impl))
-    f(q, k, v).block_until_ready()
-    row[f"attention_{impl}_ms"] = median_ms(lambda: f(q, k, v).block_until_ready(), reps)
+    fns[f"attention_{impl}_ms"] = lambda f=f: f(q, k, v).block_until_ready()
   tq, tk, tv = (torch.from_numpy(x).transpose(1, 2).contiguous() for x in (q, k, v))
-  sdpa = torch.nn.functional.scaled_dot_product_attention
-  row["attention_torch_ms"] = median_ms(lambda: sdpa(tq, tk, tv), reps)
-  return row
+  fns["attention_torch_ms"] = lambda: torch.nn.functional.scaled_dot_product_attention(tq, tk, tv)
+  return interleaved_ms(fns, reps)
 
 
 def variant_row(name: str, impls: list[str], reps: int) -> dict:
@@ -63,18 +63,21 @@ def variant_row(name: str, impls: list[str], reps: int) -> dict:
   x = torch.randn(1, 3, 518, 518)
   images = jnp.asarray(x.permute(0, 2, 3, 1).numpy())
   with torch.no_grad():
-    row = {"model": f"ViT-{name}/14", "torch_ms": median_ms(lambda: hf(pixel_values=x), reps)}
     ref = hf(pixel_values=x).last_hidden_state[:, 1:].numpy()
+  row, fns = {"model": f"ViT-{name}/14"}, {}
   for impl in impls:
     model = DinoV2(report.config, attention=impl)
     forward = jax.jit(lambda p, im, model=model: model.apply({"params": p}, im)[0])
     start = time.perf_counter()
     compiled = forward.lower(params, images).compile()
     row[f"jax_{impl}_compile_s"] = time.perf_counter() - start
-    row[f"jax_{impl}_ms"] = median_ms(lambda: compiled(params, images).block_until_ready(), reps)
-    row[f"jax_{impl}_over_torch"] = row[f"jax_{impl}_ms"] / row["torch_ms"]
     got = np.asarray(compiled(params, images)).reshape(ref.shape)
     row[f"jax_{impl}_max_rel_err"] = float(np.abs(got - ref).max() / np.abs(ref).max())
+    fns[f"jax_{impl}_ms"] = lambda c=compiled: c(params, images).block_until_ready()
+  with torch.no_grad():
+    row |= interleaved_ms(fns | {"torch_ms": lambda: hf(pixel_values=x)}, reps)
+  for impl in impls:
+    row[f"jax_{impl}_over_torch"] = row[f"jax_{impl}_ms"] / row["torch_ms"]
   return row | layer_attention(VARIANTS[name]["num_attention_heads"], impls, reps)
 
 

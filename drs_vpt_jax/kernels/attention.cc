@@ -44,7 +44,7 @@ inline v8 Load(const float* p) {
 
 inline void Store(float* p, v8 x) { std::memcpy(p, &x, sizeof(v8)); }
 
-inline v8 Splat(float s) { return v8{} + s; }
+inline v8 Splat(float s) { return v8{s, s, s, s, s, s, s, s}; }
 
 // exp(x) for x <= 0 to about 1 ulp (Cephes' expf polynomial on [-ln 2 / 2, ln 2 / 2]); below
 // -87.3 it returns 2^-126 instead of a denormal or zero, which a softmax row cannot tell apart.
@@ -102,10 +102,16 @@ void PackKeys(const float* k, const float* v, const bool* valid, int64_t s_len, 
   }
 }
 
-// logits[r, :m_pad] = q[r] K^T for r < rows (q [rows + kTile, d] contiguous, zero-padded).
-void Logits(const Keys& keys, const float* q, int64_t rows, int64_t d, float* logits) {
+// logits[r, :m_pad] = q[r] K^T for r < rows (q [rows + kTile, d] contiguous, zero-padded;
+// the columns of padding keys are -inf), and top[r] = max_s logits[r, s].
+void Logits(const Keys& keys, const float* q, int64_t rows, int64_t d, float* logits,
+            float* top) {
+  v8 row_max[kBlock + kTile];
+  std::fill_n(row_max, rows + kTile, Splat(-INFINITY));
   for (int64_t j = 0; j < keys.m_pad; j += kWidth) {
     const float* kt = keys.kt.data() + j * d;
+    const v8 lane = {0, 1, 2, 3, 4, 5, 6, 7};  // the last tile's padding keys
+    const i8 real[2] = {lane < Splat(keys.m - j), lane + Splat(8) < Splat(keys.m - j)};
     for (int64_t t = 0; t < rows; t += kTile) {
       v8 acc[kTile][2] = {};
       const float* a = q + t * d;
@@ -118,24 +124,25 @@ void Logits(const Keys& keys, const float* q, int64_t rows, int64_t d, float* lo
         }
       }
       for (int64_t r = 0; r < kTile; ++r) {  // logits has kTile spare rows
+        if (j + kWidth > keys.m) {
+          for (int h = 0; h < 2; ++h) acc[r][h] = real[h] ? acc[r][h] : Splat(-INFINITY);
+        }
         Store(logits + (t + r) * keys.m_pad + j, acc[r][0]);
         Store(logits + (t + r) * keys.m_pad + j + 8, acc[r][1]);
+        const v8 m = acc[r][0] > acc[r][1] ? acc[r][0] : acc[r][1];
+        row_max[t + r] = m > row_max[t + r] ? m : row_max[t + r];
       }
     }
   }
+  for (int64_t r = 0; r < rows; ++r) {
+    top[r] = row_max[r][0];
+    for (int c = 1; c < 8; ++c) top[r] = std::max(top[r], row_max[r][c]);
+  }
 }
 
-// Row r of logits [., m_pad] (m valid) to exp(l - max l) in place; returns the row's sum.
-float SoftmaxNumerator(float* row, int64_t m) {
+// Row [m] of logits to exp(l - top) in place (top: the row's max); returns the row's sum.
+float SoftmaxNumerator(float* row, int64_t m, float top) {
   const int64_t wide = m - m % 8;
-  v8 mx = Splat(-INFINITY);
-  for (int64_t s = 0; s < wide; s += 8) {
-    const v8 x = Load(row + s);
-    mx = x > mx ? x : mx;
-  }
-  float top = -INFINITY;
-  for (int i = 0; i < 8; ++i) top = std::max(top, mx[i]);
-  for (int64_t s = wide; s < m; ++s) top = std::max(top, row[s]);
   v8 sum = {};
   for (int64_t s = 0; s < wide; s += 8) {
     const v8 e = Exp(Load(row + s) - Splat(top));
@@ -195,16 +202,16 @@ void AttendRows(const Head& hd, int64_t begin, int64_t end) {
   const float scale = 1.0f / std::sqrt(static_cast<float>(d));
   std::vector<float> q((kBlock + kTile) * d, 0.0f);
   std::vector<float> logits((kBlock + kTile) * keys.m_pad, 0.0f);
-  float sums[kBlock];
+  float top[kBlock], sums[kBlock];
   for (int64_t t0 = begin; t0 < end; t0 += kBlock) {
     const int64_t rows = std::min(kBlock, end - t0);
     for (int64_t r = 0; r < rows; ++r) {
       for (int64_t i = 0; i < d; ++i) q[r * d + i] = hd.q[(t0 + r) * stride + i] * scale;
     }
     std::fill(q.begin() + rows * d, q.end(), 0.0f);
-    Logits(keys, q.data(), rows, d, logits.data());
+    Logits(keys, q.data(), rows, d, logits.data(), top);
     for (int64_t r = 0; r < rows; ++r) {
-      sums[r] = SoftmaxNumerator(logits.data() + r * keys.m_pad, keys.m);
+      sums[r] = SoftmaxNumerator(logits.data() + r * keys.m_pad, keys.m, top[r]);
     }
     Values(keys, logits.data(), sums, rows, d, hd.out + t0 * stride, stride);
   }
