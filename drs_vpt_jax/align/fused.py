@@ -31,8 +31,7 @@ if TYPE_CHECKING:  # gauss_newton imports this module
 
 Array = jax.Array
 
-SOURCE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "kernels",
-                      "normal_equations.cc")
+SOURCE = os.path.join(cpp_extension.KERNELS, "normal_equations.cc")
 TARGET = "drs_vpt_normal_equations"
 ROBUST_KINDS = {"l2": 0, "cauchy": 1, "barron": 2, "huber": 3}  # normal_equations.cc's enum
 

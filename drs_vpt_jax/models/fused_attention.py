@@ -17,8 +17,7 @@ from drs_vpt_jax.utils import cpp_extension
 
 Array = jax.Array
 
-SOURCE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "kernels",
-                      "attention.cc")
+SOURCE = os.path.join(cpp_extension.KERNELS, "attention.cc")
 TARGET = "drs_vpt_attention"
 
 

@@ -20,8 +20,7 @@ from drs_vpt_jax.utils import cpp_extension
 
 Array = jax.Array
 
-SOURCE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "kernels",
-                      "subm_conv.cc")
+SOURCE = os.path.join(cpp_extension.KERNELS, "subm_conv.cc")
 TARGET = "drs_vpt_subm_conv"
 
 
