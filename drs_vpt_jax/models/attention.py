@@ -14,8 +14,9 @@ Implementations (`implementation=`):
              more than `query_block` queries, else "xla";
   - "xla": jax.nn.dot_product_attention's XLA path;
   - "fused": on CPU, one XLA FFI call per attention (`models/fused_attention.py`): the logits
-    of a block of queries stay in cache, 3-8x faster than "blocked" and about on par with or
-    faster than torch's fused CPU kernel (benchmarks/RESULTS.md); derivatives are those of the
+    of a block of queries stay in cache, 2.4-3.2x faster than "blocked" per ViT layer (the
+    Sonata encoder 2.3-2.5x) and about on par with torch's fused CPU kernel
+    (benchmarks/RESULTS.md); derivatives are those of the
     path it replaces ("blocked" or "xla"), so a train step's program has no custom call;
   - "cudnn": cuDNN's fused flash attention (NVIDIA GPUs, bf16/fp16);
   - "splash": the Pallas TPU splash-attention kernel (`splash_attention`), the key mask given as
