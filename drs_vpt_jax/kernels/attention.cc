@@ -187,7 +187,7 @@ struct Head {
   const float *q, *k, *v;  // row 0 of this head: rows H d apart
   const bool* valid;       // [S]
   float* out;
-  int64_t t_len, s_len, heads, d;
+  int64_t s_len, heads, d;
 };
 
 // Query rows [begin, end) of one head.
@@ -256,7 +256,7 @@ ffi::Error AttentionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buf
                   k.typed_data() + index[1][b] * kv_rows + h * d,
                   v.typed_data() + index[2][b] * kv_rows + h * d,
                   key_valid.typed_data() + index[3][b] * s_len,
-                  out->typed_data() + b * q_rows + h * d, t_len, s_len, heads, d};
+                  out->typed_data() + b * q_rows + h * d, s_len, heads, d};
     AttendRows(hd, begin, std::min(begin + chunk, t_len));
   });
   return ffi::Error::Success();

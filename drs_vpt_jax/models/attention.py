@@ -161,11 +161,12 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_mask: Array | None =
   fused = lambda *a: _on_mesh(cpu_kernel_or_reference(fused_attention.attention_cpu, blocked),
                               *a, batch_sharded=batch_sharded)
   splash = lambda *a: _on_mesh(splash_attention, *a, batch_sharded=batch_sharded)
-  if implementation == "fused" and not fused_attention.applies(q, k, v):
+  fusable = implementation in ("auto", "fused") and fused_attention.applies(q, k, v)
+  if implementation == "fused" and not fusable:
     raise ValueError("attention implementation 'fused' needs float32 q, k, v and its C++ "
                      f"handler built (got {q.dtype}; a build failure warns once)")
   if implementation == "auto":
-    cpu = fused if fused_attention.applies(q, k, v) else blocked
+    cpu = fused if fusable else blocked
     return by_platform(q, k, v, key_mask, cpu=cpu, tpu=splash, cuda=_cuda_auto, default=_xla)
   chosen = {"xla": _xla, "cudnn": _cudnn, "splash": splash, "blocked": blocked,
             "fused": fused}[implementation]

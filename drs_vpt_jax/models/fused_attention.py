@@ -26,9 +26,9 @@ def available() -> bool:
   return cpp_extension.register_cpu_targets(SOURCE, ((TARGET, "DrsVptAttention"),))
 
 
-def applies(*operands: Array | None) -> bool:
+def applies(q: Array, k: Array, v: Array) -> bool:
   """Whether the fused kernel can take these q, k, v: all float32, and the handler built."""
-  return all(x.dtype == jnp.float32 for x in operands[:3]) and available()
+  return all(x.dtype == jnp.float32 for x in (q, k, v)) and available()
 
 
 def attention_cpu(q: Array, k: Array, v: Array, key_mask: Array | None = None) -> Array:
