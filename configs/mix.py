@@ -32,7 +32,7 @@ def _base() -> ml_collections.ConfigDict:
       pipeline=dict(batch_size=1, image_hw=(392, 518), point_budget=50_000, voxel=None,
                     perturbation="wide_baseline", max_translation=10.0, max_yaw_deg=180.0,
                     scan_frame="camera", random_crop=True, num_workers=4, skip_bad=True,
-                    stage_ratios=config_dict.placeholder(tuple)),
+                    stage_ratios=config_dict.placeholder(tuple), read_threads=2, read_ahead=8),
       grid_size=config_dict.placeholder(float))  # None: adaptive (5 mm - 10 cm)
   c.eval = dict(sources={}, every=5000, batches=50, batch_size=1)
   c.optim = dict(lr=2e-4, warmup_steps=2000, total_steps=200_000, min_lr_ratio=1e-3,
@@ -126,7 +126,8 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   c.data.weights = {"synthetic": 1.0}
   c.data.pipeline = dict(batch_size=2, image_hw=(112, 154), point_budget=1500, voxel=None,
                          perturbation="wide_baseline", max_translation=1.0, max_yaw_deg=20.0,
-                         scan_frame="sensor", random_crop=False, num_workers=0, skip_bad=True)
+                         scan_frame="sensor", random_crop=False, num_workers=0, skip_bad=True,
+                         read_threads=2, read_ahead=8)
   c.data.grid_size = 0.1
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
                                          size=64)},

@@ -117,6 +117,37 @@ def test_worker_processes_give_the_same_batches():
   assert all(_same(x, y) for x, y in zip(want, got))
 
 
+class Counted:
+  """A cheap source that counts the samples read from it."""
+
+  def __init__(self, size):
+    self.sample = synthetic.SyntheticScenes(SCENES, "train", size=1)[0]
+    self.size, self.reads = size, 0
+
+  def __len__(self):
+    return self.size
+
+  def __getitem__(self, i):
+    self.reads += 1
+    return self.sample
+
+
+def test_read_ahead_is_bounded_and_keeps_the_batches():
+  """Taking one batch reads at most batch + read_ahead (+ one in flight per thread) samples,
+  not Grain's default 500; the read-ahead changes no batch."""
+  import time
+  config = dataclasses.replace(CONFIG, point_budget=300, read_threads=2, read_ahead=3)
+  source = Counted(1000)
+  it = iter(_pipe(config, {"a": source}))
+  first = next(it)
+  time.sleep(0.5)  # let the threads fill what they may
+  assert config.batch_size <= source.reads <= config.batch_size + 3 + 2
+  none = dataclasses.replace(config, read_threads=0, read_ahead=0)
+  assert _same(first, next(iter(_pipe(none, {"a": Counted(1000)}))))
+  with pytest.raises(ValueError, match="read_threads and read_ahead"):
+    dataclasses.replace(config, read_ahead=-1)
+
+
 def test_blank_batch_has_the_shapes_and_dtypes_of_real_batches():
   """What ahead-of-time compilation feeds the train step (drs_vpt_jax.aot) is what the pipeline
   gives at fixed caps: every key, shape and dtype, scan structure included."""

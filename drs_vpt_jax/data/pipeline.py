@@ -5,7 +5,7 @@
       [shard_index::shard_count]                               # per host, disjoint and complete
       .shuffle(seed).repeat(epochs)                            # seeded; a new order per epoch
       .random_map(ToExample(config, builder))                  # per-element rng: resumable
-      .to_iter_dataset().batch(B, batch_fn=Collate(builder))   # common Sonata caps per batch
+      .to_iter_dataset(read).batch(B, batch_fn=Collate(builder))  # common Sonata caps per batch
       .mp_prefetch(workers)                                    # optional worker processes
 The iterator's `get_state()` / `set_state()` restores exactly the batches that would have come
 next (Grain's own state; checkpoint.py saves it with the train state).
@@ -61,6 +61,12 @@ class PipelineConfig:
   seed: int = 0
   epochs: int | None = None  # None: repeat forever
   num_workers: int = 0  # Grain worker processes (0: in the main process)
+  # Read-ahead in each process: threads making examples, and examples made ahead of the batch
+  # being taken. Grain's defaults (16 threads, 500 examples) make hundreds of examples that a
+  # short run never uses, beside the step's tracing and compile: on 2 cores they made the tiny
+  # train step trace 2.3x slower (benchmarks/RESULTS.md, "Test suite").
+  read_threads: int = 2
+  read_ahead: int = 8
   skip_bad: bool = True  # replace bad samples (counted in the batch) instead of raising
   max_retries: int = 10
 
@@ -69,6 +75,9 @@ class PipelineConfig:
       raise ValueError(f"perturbation must be none, wide_baseline or so3, got {self.perturbation!r}")
     if self.scan_frame not in transforms.SCAN_FRAMES:
       raise ValueError(f"scan_frame must be one of {transforms.SCAN_FRAMES}, got {self.scan_frame!r}")
+    if self.read_threads < 0 or self.read_ahead < 0:
+      raise ValueError(f"read_threads and read_ahead must be >= 0 (0: none), got "
+                       f"{self.read_threads} and {self.read_ahead}")
 
 
 class SafeSource:
@@ -162,7 +171,8 @@ def build_pipeline(sources: dict[str, Source], weights: dict[str, float] | None,
   ds = datasets[0] if len(datasets) == 1 else grain.MapDataset.mix(datasets, weights)
   ds = ds[shard_index::shard_count].shuffle(seed=config.seed).repeat(config.epochs)
   ds = ds.random_map(ToExample(config, builder), seed=config.seed)
-  it = ds.to_iter_dataset().batch(config.batch_size, drop_remainder=True,
+  read = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=config.read_ahead)
+  it = ds.to_iter_dataset(read).batch(config.batch_size, drop_remainder=True,
                                   batch_fn=Collate(builder))
   if config.num_workers:
     it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.num_workers))
