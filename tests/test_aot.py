@@ -35,7 +35,19 @@ def _expected_shard(path: str, shape: tuple[int, ...]) -> tuple[int, ...]:
   return shape
 
 
-def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits():
+@pytest.fixture
+def low_effort():
+  """XLA:TPU at its lowest execution-time effort: what is checked here (shardings, memory
+  accounting, kernels) does not depend on the schedule's quality, and the compile takes 70-100 s
+  instead of 104-133 (benchmarks/RESULTS.md, "Test suite"). `python -m drs_vpt_jax.aot` keeps the
+  default effort."""
+  before = jax.config.jax_exec_time_optimization_effort
+  jax.config.update("jax_exec_time_optimization_effort", -1.0)
+  yield
+  jax.config.update("jax_exec_time_optimization_effort", before)
+
+
+def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits(low_effort):
   from drs_vpt_jax import aot
   from drs_vpt_jax.optim import param_path
   devices, hbm = aot.topology("v5e:2x2")
