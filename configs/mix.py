@@ -124,10 +124,8 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   c.data.sources = {"synthetic": dict(kind="synthetic", scenes=scenes, split="train",
                                       size=100_000)}
   c.data.weights = {"synthetic": 1.0}
-  c.data.pipeline = dict(batch_size=2, image_hw=(112, 154), point_budget=1500, voxel=None,
-                         perturbation="wide_baseline", max_translation=1.0, max_yaw_deg=20.0,
-                         scan_frame="sensor", random_crop=False, num_workers=0, skip_bad=True,
-                         read_threads=2, read_ahead=8)
+  c.data.pipeline.update(batch_size=2, image_hw=(112, 154), point_budget=1500, max_translation=1.0,
+                         max_yaw_deg=20.0, scan_frame="sensor", random_crop=False, num_workers=0)
   c.data.grid_size = 0.1
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
                                          size=64)},

@@ -5,7 +5,7 @@
       [shard_index::shard_count]                               # per host, disjoint and complete
       .shuffle(seed).repeat(epochs)                            # seeded; a new order per epoch
       .random_map(ToExample(config, builder))                  # per-element rng: resumable
-      .to_iter_dataset(read).batch(B, batch_fn=Collate(builder))  # common Sonata caps per batch
+      .to_iter_dataset(read).batch(B, batch_fn=Collate(builder)) # common Sonata caps per batch
       .mp_prefetch(workers)                                    # optional worker processes
 The iterator's `get_state()` / `set_state()` restores exactly the batches that would have come
 next (Grain's own state; checkpoint.py saves it with the train state).
