@@ -6,6 +6,13 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # TPU programs are compiled (not run) by several test workers at once: no libtpu lockfile.
 os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
 os.environ.setdefault("TPU_SKIP_MDS_QUERY", "1")
+# The tests check values and equalities, not speed: LLVM without its optimisation passes
+# compiles the CPU programs in about half the time (a cold run of test_model, test_align_refine
+# and test_registrar: 6:46 -> 5:08; warm 3:31 -> 3:38, benchmarks/RESULTS.md, "Test suite").
+# Set before jax starts, for this process and every subprocess that inherits its environment.
+CHEAP_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if CHEAP_CODEGEN not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CHEAP_CODEGEN}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

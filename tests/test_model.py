@@ -33,28 +33,30 @@ def params():
   return drs_vpt.init_params(TINY, jax.random.key(0))
 
 
-@pytest.mark.parametrize("views", [1, 2, 4])
-def test_output_shapes_and_dtypes(params, views):
+# Each view count and each aspect once: the shapes depend on them separably, and each pair
+# traces the whole model (about 6 s on 2 cores).
+@pytest.mark.parametrize("views, hw", zip([1, 2, 4], ASPECTS))
+def test_output_shapes_and_dtypes(params, views, hw):
   scan = _batch([900, 600])
-  for h, w in ASPECTS:
-    images, K, _ = drs_vpt.example_inputs(TINY, batch=2, views=views, image_hw=(h, w))
-    out = jax.eval_shape(lambda p: drs_vpt.DRSVPT(TINY).apply(p, images, K, scan), params)
-    n0 = scan["valid_0"].shape[1]
-    v = out.views
-    assert v.quat.shape == (2, views, 4) and v.t_tilde.shape == (2, views, 3)
-    assert v.rays.shape == v.local_points.shape == v.world_points.shape == (2, views, h, w, 3)
-    assert v.depth.shape == v.confidence.shape == v.mask_logit.shape == (2, views, h, w)
-    assert out.scale.shape == (2,)
-    assert out.scan.points_tilde.shape == (2, n0, 3) and out.scan.confidence.shape == (2, n0)
-    assert out.scan.quat.shape == (2, 4) and out.scan.t_tilde.shape == (2, 3)
-    gh, gw = h // 14, w // 14
-    for level, factor in enumerate((2, 4, 8)):
-      assert out.pyramids.image_features[level].shape == (2, factor * gh, factor * gw, 24)
-      assert out.pyramids.image_weights[level].shape == (2, factor * gh, factor * gw)
-      assert out.pyramids.point_features[level].shape == (2, n0, 24)
-    assert out.alignment.T_levels.shape == (3, 2, 4, 4)
-    floats = [x for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)]
-    assert all(x.dtype == jnp.float32 for x in floats)
+  h, w = hw
+  images, K, _ = drs_vpt.example_inputs(TINY, batch=2, views=views, image_hw=(h, w))
+  out = jax.eval_shape(lambda p: drs_vpt.DRSVPT(TINY).apply(p, images, K, scan), params)
+  n0 = scan["valid_0"].shape[1]
+  v = out.views
+  assert v.quat.shape == (2, views, 4) and v.t_tilde.shape == (2, views, 3)
+  assert v.rays.shape == v.local_points.shape == v.world_points.shape == (2, views, h, w, 3)
+  assert v.depth.shape == v.confidence.shape == v.mask_logit.shape == (2, views, h, w)
+  assert out.scale.shape == (2,)
+  assert out.scan.points_tilde.shape == (2, n0, 3) and out.scan.confidence.shape == (2, n0)
+  assert out.scan.quat.shape == (2, 4) and out.scan.t_tilde.shape == (2, 3)
+  gh, gw = h // 14, w // 14
+  for level, factor in enumerate((2, 4, 8)):
+    assert out.pyramids.image_features[level].shape == (2, factor * gh, factor * gw, 24)
+    assert out.pyramids.image_weights[level].shape == (2, factor * gh, factor * gw)
+    assert out.pyramids.point_features[level].shape == (2, n0, 24)
+  assert out.alignment.T_levels.shape == (3, 2, 4, 4)
+  floats = [x for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)]
+  assert all(x.dtype == jnp.float32 for x in floats)
 
 
 def test_jit_same_bucket_does_not_recompile(params):

@@ -13,7 +13,7 @@ import textwrap
 
 import numpy as np
 
-from conftest import HANG_GUARD_S
+from conftest import CHEAP_CODEGEN, HANG_GUARD_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla"))
@@ -25,13 +25,10 @@ SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
 
 
 def _env(**extra):
-  # The training subprocesses test equalities, not speed: LLVM's cheaper codegen without its
-  # expensive passes compiles their steps in half the time (every run that is compared uses the
-  # same flags).
+  # Every run that is compared compiles with the same flags (conftest.CHEAP_CODEGEN).
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
              JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=ROOT, XLA_FLAGS="--xla_backend_optimization_level=0 "
-                                        "--xla_llvm_disable_expensive_passes=true")
+             PYTHONPATH=ROOT, XLA_FLAGS=CHEAP_CODEGEN)
   return env | extra
 
 
