@@ -13,6 +13,10 @@ os.environ.setdefault("TPU_SKIP_MDS_QUERY", "1")
 CHEAP_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 if CHEAP_CODEGEN not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CHEAP_CODEGEN}".strip()
+# For a test whose time is running its programs (a training loop), not compiling them:
+# `jax.jit(f, compiler_options=OPTIMISED_CODEGEN)` compiles with LLVM's defaults again.
+OPTIMISED_CODEGEN = {"xla_backend_optimization_level": 3,
+                     "xla_llvm_disable_expensive_passes": False}
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

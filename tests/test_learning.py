@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from conftest import OPTIMISED_CODEGEN
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -64,7 +66,8 @@ def test_scan_pose_head_memorises_the_perturbation_of_a_few_scenes():
   sonata, head = Sonata(model_config.sonata), PoseHead(model_config.pose_width)
   first = jax.tree.map(lambda x: jnp.asarray(x[0]), train_batches[0]["scan"])
   sonata_params = sonata.init(jax.random.key(0), first["feat"], first, True)["params"]
-  features = jax.jit(lambda s: sonata.apply({"params": sonata_params}, s["feat"], s, True)[0])
+  features = jax.jit(lambda s: sonata.apply({"params": sonata_params}, s["feat"], s, True)[0],
+                     compiler_options=OPTIMISED_CODEGEN)
 
   def inputs(batch):  # point tokens of the frozen Sonata, the rotation to learn
     scan = jax.tree.map(jnp.asarray, batch["scan"])
@@ -82,7 +85,7 @@ def test_scan_pose_head_memorises_the_perturbation_of_a_few_scenes():
     return jnp.mean(jnp.minimum(jnp.linalg.norm(q - q_gt, axis=-1),
                                 jnp.linalg.norm(q + q_gt, axis=-1)))
 
-  @jax.jit
+  @functools.partial(jax.jit, compiler_options=OPTIMISED_CODEGEN)
   def step(p, o, example):
     g = jax.grad(loss)(p, *example)
     u, o = tx.update(g, o, p)
