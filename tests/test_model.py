@@ -35,7 +35,7 @@ def params():
 
 # Each view count and each aspect once: the shapes depend on them separably, and each pair
 # traces the whole model (about 6 s on 2 cores).
-@pytest.mark.parametrize("views, hw", zip([1, 2, 4], ASPECTS))
+@pytest.mark.parametrize("views, hw", list(zip([1, 2, 4], ASPECTS)))
 def test_output_shapes_and_dtypes(params, views, hw):
   scan = _batch([900, 600])
   h, w = hw
