@@ -1,15 +1,22 @@
-"""The small synthetic training set-up shared by the training tests and their subprocesses."""
+"""The two-process training test's body (tests/test_train.py): a small synthetic set-up built
+as train.py builds it, its step on a data x FSDP mesh over both processes, and the reference."""
 
 import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from drs_vpt_jax import parallel, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The rules that shard params over the FSDP axis (a trunk and a head kernel family).
+RULES = ((r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp"))
 
 
-def small_config(batch_size: int = 2):
+def small_config(batch_size: int = 4):
   """configs/mix.py:synthetic at one 56 x 70 view and 300 points, and its model config."""
   sys.path.insert(0, os.path.join(ROOT, "configs"))
   import mix
@@ -19,13 +26,13 @@ def small_config(batch_size: int = 2):
   cfg.data.pipeline.image_hw = (56, 70)
   cfg.data.pipeline.point_budget = 300
   cfg.data.pipeline.batch_size = batch_size
+  cfg.mesh.rules = RULES
   return cfg, drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
 
 
 def hosts_batch(cfg, model_config, shards) -> dict:
   """The first training batches (NumPy) of the given hosts' data shards out of two,
   concatenated: what a data-parallel step over those hosts sees as its global batch."""
-  from drs_vpt_jax import train
   batches = []
   for k in shards:
     data, _ = train.build_pipelines(cfg, model_config, k, 2)
@@ -33,45 +40,79 @@ def hosts_batch(cfg, model_config, shards) -> dict:
   return jax.tree.map(lambda *x: np.concatenate(x), *batches)
 
 
-def small_setup(batch_size: int = 2, rules=()):
-  """(config, model config, fresh train state, un-jitted train step); the params that the
-  sharding rules [(regex, axis)] match keep their own Adam moments (optim.make_optimizer)."""
-  from drs_vpt_jax import losses, train
-  from drs_vpt_jax.models import drs_vpt
-  from drs_vpt_jax.optim import OptimConfig, make_optimizer
-  from drs_vpt_jax.utils.config import replace_nested
-  cfg, model_config = small_config(batch_size)
-  params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
-  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params,
-                                 separate=[regex for regex, _ in rules])
-  state = train.make_state(params, tx, jax.random.key(1))
-  step = train.make_train_step(drs_vpt.DRSVPT(model_config), tx, schedules["default"],
-                               losses.LossConfig())
-  return cfg, model_config, state, step
+def _host(tree) -> dict:
+  """Every leaf as one NumPy array (a leaf of a multi-process sharding gathered first)."""
+  leaves = jax.tree.leaves(tree)
+  if any(not x.is_fully_addressable or not x.is_fully_replicated for x in leaves):
+    mesh = leaves[0].sharding.mesh
+    tree = jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, P()))(tree)
+  return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), tree)
 
 
-def summary(loss, grad_norm, params) -> dict:
-  """What the processes compare: the loss, the gradient norm and per-leaf sums of |param|."""
-  leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(params)]
-  return {"loss": float(loss.addressable_data(0)),
-          "grad_norm": float(grad_norm.addressable_data(0)),
-          "params": [float(np.abs(x).sum()) for x in leaves]}
+def one_device_reference(cfg, model_config, params) -> dict:
+  """The step on one device over both hosts' batches (the reference), and the NaN guard on
+  the same compiled step: a poisoned batch must leave the state alone and count the step."""
+  mesh = parallel.make_mesh(devices=jax.devices()[:1])
+  batch = jax.tree.map(jnp.asarray, hosts_batch(cfg, model_config, [0, 1]))
+  with jax.set_mesh(mesh):
+    state, shardings, step = train.build_training(cfg, model_config, mesh, params)
+    start = _host(state)
+    fresh = lambda: jax.device_put(start, shardings)  # the step donates its state
+    step = step.lower(fresh(), batch).compile()
+    new, metrics = step(fresh(), batch)
+    poisoned = dict(batch, intrinsics=batch["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
+    kept, nan_metrics = step(fresh(), poisoned)
+  kept = _host(kept)
+  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a),
+                                                               jax.tree.leaves(b)))
+  return {"state": _host(new), "loss": float(metrics["loss"]),
+          "grad_norm": float(metrics["grad_norm"]), "ok": bool(metrics["update_ok"]),
+          "nan_ok": bool(nan_metrics["update_ok"]), "nan_grad": float(nan_metrics["grad_norm"]),
+          "nan_unchanged": same(kept["params"], start["params"])
+          and same(kept["opt_state"], start["opt_state"]), "nan_step": int(kept["step"])}
 
 
-def two_process_step(state, step, cfg, model_config) -> dict:
-  """The train step on a data=2 mesh of one device in each of two processes, each reading its
-  own data shard: {processes, devices} and the summary of the new state."""
-  from jax.sharding import NamedSharding, PartitionSpec as P
-  from drs_vpt_jax import parallel, train
+def sharded_step(cfg, model_config, params) -> dict:
+  """The step on a data=4 x fsdp=2 mesh over every process's devices, each process reading
+  its own data shard, compiled as train.py compiles it (`train.compile_step`: every process
+  compiles, waits for the others, then runs). The state's shardings, the metrics and the new
+  state (gathered: NumPy)."""
+  mesh = parallel.make_mesh(data=4, fsdp=2)
   batch = hosts_batch(cfg, model_config, [jax.process_index()])
-  mesh = parallel.make_mesh(data=2)
-  # device_put onto a mesh of both processes checks that the value is the same on each, with
-  # one collective per leaf: both must arrive (gloo's connect timeout is fixed).
-  parallel.barrier("batch_ready")
-  replicated = NamedSharding(mesh, P())
-  state, batch = jax.device_put(state, replicated), parallel.global_batch(batch, mesh)
-  with jax.set_mesh(mesh):  # traced and compiled as train.py does (all compile, then run)
-    new, metrics = train.compile_step(jax.jit(step, out_shardings=(replicated, replicated)),
-                                      state, batch, cfg)(state, batch)
-  return {"processes": jax.process_count(), "devices": len(mesh.devices.flat)} | summary(
-      metrics["loss"], metrics["grad_norm"], new["params"])
+  with jax.set_mesh(mesh):
+    state, shardings, step = train.build_training(cfg, model_config, mesh, params)
+    abstract = lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
+    batch_in = parallel.batch_sharding(mesh)
+    global_batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+        (x.shape[0] * jax.process_count(),) + x.shape[1:], x.dtype, sharding=batch_in), batch)
+    # Compiled from shapes, so that each process compiles before the first collective.
+    step = train.compile_step(step, jax.tree.map(abstract, state, shardings), global_batch, cfg)
+    # device_put onto a mesh of both processes checks that the value is the same on each.
+    new, metrics = step(jax.device_put(state, shardings), parallel.global_batch(batch, mesh))
+  count = lambda tree: sum(s.spec != P() for s in jax.tree.leaves(tree))
+  return {"processes": jax.process_count(), "devices": len(mesh.devices.flat),
+          "sharded_params": count(shardings["params"]),
+          "sharded_moments": count(shardings["opt_state"]),
+          "loss": float(metrics["loss"].addressable_data(0)),
+          "grad_norm": float(metrics["grad_norm"].addressable_data(0)), "state": _host(new)}
+
+
+def run() -> dict:
+  """This process's side of the two-process test. Process 0 computes the reference first
+  (the other compiles its step meanwhile) and compares; both report their state's per-leaf
+  sums, which one SPMD program makes equal."""
+  cfg, model_config = small_config()
+  params = train.init_params(cfg, model_config, jax.random.key(cfg.seed))
+  reference = one_device_reference(cfg, model_config, params) if jax.process_index() == 0 else {}
+  result = sharded_step(cfg, model_config, params)
+  state = result.pop("state")
+  result["sums"] = [float(np.abs(x).sum()) for x in jax.tree.leaves(state)]
+  if reference:
+    want = reference.pop("state")
+    pairs = lambda key: zip(jax.tree.leaves(state[key]), jax.tree.leaves(want[key]))
+    result["params_equal"] = all(np.array_equal(x, y) for x, y in pairs("params"))
+    # Adam's moments after one step are (1 - b1) g and (1 - b2) g^2: per-leaf gradients.
+    result["moments_rel"] = max(float(np.abs(x - y).max() / (np.abs(y).max() + 1e-30))
+                                for x, y in pairs("opt_state") if y.size)
+    result["reference"] = reference
+  return result

@@ -1,5 +1,5 @@
-"""Training: exact resume after SIGKILL, the console, corrupt checkpoints, sharded and 2-process
-steps equal to one device, the NaN guard."""
+"""Training: exact resume after SIGKILL, the console, corrupt checkpoints, a two-process data x
+FSDP step equal to one device, the NaN guard."""
 
 import json
 import os
@@ -125,62 +125,17 @@ def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
   assert any(d.startswith("2.corrupt-") for d in os.listdir(tmp_path / "checkpoints"))
 
 
-SHARDED = textwrap.dedent("""
-  import os, json, sys
-  os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=8"
-  import jax, jax.numpy as jnp, numpy as np
-  from jax.sharding import PartitionSpec as P
-  sys.path.insert(0, "tests")
-  from small_train import hosts_batch, small_setup, summary
-  from drs_vpt_jax import parallel, train
-  from drs_vpt_jax.optim import OptimConfig, make_optimizer
-  from drs_vpt_jax.utils.config import replace_nested
-  # Both hosts' batches of the two-process run (4 each): the one-device reference of all three.
-  rules = [(r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp")]
-  cfg, model_config, state, step = small_setup(batch_size=4, rules=rules)
-  batch = hosts_batch(cfg, model_config, [0, 1])
-  one_step = jax.jit(step)
-  one = jax.device_put((state, jax.tree.map(jnp.asarray, batch)), jax.devices()[0])
-  with jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1])):  # traced as train.py does
-    s1, m1 = one_step(*one)
-  # The NaN guard, on the same compiled step: a poisoned batch must leave the state alone.
-  poisoned = dict(one[1], intrinsics=one[1]["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
-  with jax.set_mesh(parallel.make_mesh(devices=jax.devices()[:1])):
-    s_nan, m_nan = one_step(one[0], poisoned)
-  unchanged = all(bool(jnp.array_equal(a, b)) for a, b in
-                  zip(jax.tree.leaves(s_nan["params"]), jax.tree.leaves(state["params"])))
-  mesh = parallel.make_mesh(data=4, fsdp=2)
-  tx, _ = make_optimizer(replace_nested(OptimConfig(), cfg.optim), state["params"],
-                         separate=[regex for regex, _ in rules])
-  shard = train.state_shardings(state, tx, mesh, rules)  # Adam's moments sharded as their params
-  sharded_params = sum(s.spec != P() for s in jax.tree.leaves(shard["params"]))
-  sharded_moments = sum(s.spec != P() for s in jax.tree.leaves(shard["opt_state"]))
-  with jax.set_mesh(mesh):
-    s8, m8 = jax.jit(step, out_shardings=(shard, None))(jax.device_put(state, shard),
-                                                         parallel.global_batch(batch, mesh))
-  diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(a)).max() + 1e-12))
-             for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s8["params"])))
-  print(json.dumps({"loss_1": float(m1["loss"]), "loss_8": float(m8["loss"]), "param_rel": diff,
-                    "grad_1": float(m1["grad_norm"]), "grad_8": float(m8["grad_norm"]),
-                    "sharded_params": int(sharded_params), "ok": bool(m1["update_ok"]),
-                    "sharded_moments": int(sharded_moments),
-                    "nan_ok": bool(m_nan["update_ok"]), "nan_grad": float(m_nan["grad_norm"]),
-                    "nan_unchanged": unchanged, "nan_step": int(s_nan["step"]),
-                    "one_device": summary(m1["loss"], m1["grad_norm"], s1["params"])}))
-""")
-
 MULTIPROCESS = textwrap.dedent("""
-  import json, sys
-  import jax
+  import json, os, sys
+  os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
   from drs_vpt_jax import parallel
   # Joins the two processes (gloo; JAX_COORDINATOR_ADDRESS is set). The heartbeat timeout is
   # a hang guard: at jax's 100 s a CI run aborted both after 93 s (both "stopped sending
   # heartbeats", so early that a suspended machine or a wall-clock step is the likely cause).
   parallel.initialize(heartbeat_timeout_s=int(sys.argv[1]))
   sys.path.insert(0, "tests")
-  from small_train import small_setup, two_process_step
-  cfg, model_config, state, step = small_setup(batch_size=4)
-  print(json.dumps(two_process_step(state, step, cfg, model_config)))
+  import small_train
+  print(json.dumps(small_train.run()))
 """)
 
 
@@ -188,47 +143,45 @@ def _last_json(out: str) -> dict:
   return json.loads(out.strip().splitlines()[-1])
 
 
-def test_sharded_and_two_process_steps_equal_one_device_and_nan_guard():
-  """Three properties from three processes, against one reference: the train step on one
-  device over both hosts' batches. On an 8-device data x FSDP mesh it equals the reference;
-  two processes of one device each (gloo), each reading its own data shard, equal it; the NaN
-  guard skips a poisoned batch."""
+def test_two_processes_with_fsdp_equal_one_device_and_nan_guard(tmp_path):
+  """The train step of train.py on a data=4 x fsdp=2 mesh over two processes of four devices
+  each (gloo), each process reading its own data shard, equals the step on one device over
+  both hosts' batches; the NaN guard skips a poisoned batch (tests/small_train.py). Two
+  processes: the first computes the reference while the second compiles."""
   with socket.socket() as s:  # a free port for the coordinator
     s.bind(("127.0.0.1", 0))
     port = str(s.getsockname()[1])
-  pair = [subprocess.Popen(
-      [sys.executable, "-c", MULTIPROCESS, str(HANG_GUARD_S)], cwd=ROOT, stdout=subprocess.PIPE,
-      stderr=subprocess.PIPE, text=True,
-      env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-               JAX_PROCESS_ID=str(k))) for k in (0, 1)]
-  runs = [p.communicate(timeout=HANG_GUARD_S) for p in pair]
+  # Output to files, not pipes: a process blocked on a full pipe stalls the other at a barrier.
+  log = lambda k, stream: tmp_path / f"process_{k}.{stream}"
+  pair = []
+  for k in (0, 1):
+    with open(log(k, "out"), "w") as out, open(log(k, "err"), "w") as err:
+      pair.append(subprocess.Popen(
+          [sys.executable, "-c", MULTIPROCESS, str(HANG_GUARD_S)], cwd=ROOT, stdout=out,
+          stderr=err, env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                               JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(k))))
+  for p in pair:
+    p.wait(timeout=HANG_GUARD_S)
+  runs = [(log(k, "out").read_text(), log(k, "err").read_text()) for k in (0, 1)]
   # Both processes' logs: the first to die names the cause, the other only its consequence.
   assert all(p.returncode == 0 for p in pair), "\n".join(
       f"process {k}, exit {p.returncode}:\n{err[-2000:]}"
       for k, (p, (_, err)) in enumerate(zip(pair, runs)))
   two = [_last_json(out) for out, _ in runs]
-  # After the pair, so that the three do not compete for the cores.
-  run = subprocess.run([sys.executable, "-c", SHARDED], cwd=ROOT, env=_env(),
-                       capture_output=True, text=True, timeout=HANG_GUARD_S)
-  assert run.returncode == 0, run.stderr[-3000:]
-  r = _last_json(run.stdout)
-  assert r["sharded_params"] > 0 and r["sharded_moments"] == 2 * r["sharded_params"]
-  # Sums over the batch and the FSDP gathers reorder float32 additions: 1e-5 relative.
-  assert abs(r["loss_1"] - r["loss_8"]) <= 1e-5 * abs(r["loss_1"])
-  assert abs(r["grad_1"] - r["grad_8"]) <= 1e-5 * abs(r["grad_1"])
-  assert r["param_rel"] < 1e-5
-  # The NaN guard on an injected NaN batch: the update is skipped, the state kept, the step counted.
-  assert r["ok"] and not r["nan_ok"] and not np.isfinite(r["nan_grad"])
-  assert r["nan_unchanged"] and r["nan_step"] == 1
-  assert (two[0]["processes"], two[0]["devices"]) == (2, 2)
-  # One SPMD program: both processes hold the same replicated result.
-  assert two[0]["loss"] == two[1]["loss"] and two[0]["params"] == two[1]["params"]
-  # Against one device: the batch mean and gloo's all-reduce reorder float32 additions. A
-  # process that read the other's shard, or a gradient missing the all-reduce, is far outside.
-  # (The first step's learning rate is 0: the params check the state's round trip; a step
-  # that moved them would not do: Adam's first update, lr * g / |g|, turns float32 rounding of
-  # near-zero gradients into differences of lr.)
-  one = r["one_device"]
+  assert (two[0]["processes"], two[0]["devices"]) == (2, 8)
+  # One SPMD program: both processes hold the same result.
+  assert all(two[0][k] == two[1][k] for k in ("loss", "grad_norm", "sums"))
+  # Adam's moments are sharded as their params.
+  assert two[0]["sharded_params"] > 0
+  assert two[0]["sharded_moments"] == 2 * two[0]["sharded_params"]
+  # Against one device: the batch mean, the FSDP gathers and gloo's all-reduce reorder float32
+  # additions (1e-5 relative). A process that read the other's shard, or a gradient missing
+  # a reduction, is far outside. The first step's learning rate is 0: the params check the
+  # state's round trip exactly, Adam's moments ((1 - b1) g, (1 - b2) g^2) each leaf's gradient.
+  one = two[0]["reference"]
   for key in ("loss", "grad_norm"):
     assert abs(two[0][key] - one[key]) <= 1e-5 * abs(one[key]), key
-  assert two[0]["params"] == one["params"]
+  assert two[0]["params_equal"] and two[0]["moments_rel"] < 1e-4, two[0]["moments_rel"]
+  # The NaN guard on an injected NaN batch: the update is skipped, the state kept, the step counted.
+  assert one["ok"] and not one["nan_ok"] and not np.isfinite(one["nan_grad"])
+  assert one["nan_unchanged"] and one["nan_step"] == 1
