@@ -16,8 +16,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RULES = ((r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp"))
 
 
-def small_config(batch_size: int = 4):
-  """configs/mix.py:synthetic at one 56 x 70 view and 300 points, and its model config."""
+def small_config():
+  """configs/mix.py:synthetic at one 56 x 70 view, 300 points and 4 examples per host, and its
+  model config."""
   sys.path.insert(0, os.path.join(ROOT, "configs"))
   import mix
   from drs_vpt_jax.models import drs_vpt
@@ -25,7 +26,7 @@ def small_config(batch_size: int = 4):
   cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
   cfg.data.pipeline.image_hw = (56, 70)
   cfg.data.pipeline.point_budget = 300
-  cfg.data.pipeline.batch_size = batch_size
+  cfg.data.pipeline.batch_size = 4
   cfg.mesh.rules = RULES
   return cfg, drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
 
@@ -49,6 +50,11 @@ def _host(tree) -> dict:
   return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), tree)
 
 
+def _equal(a, b) -> bool:
+  """Whether two trees of NumPy arrays are bit-identical leaf by leaf."""
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
 def one_device_reference(cfg, model_config, params) -> dict:
   """The step on one device over both hosts' batches (the reference), and the NaN guard on
   the same compiled step: a poisoned batch must leave the state alone and count the step."""
@@ -63,13 +69,11 @@ def one_device_reference(cfg, model_config, params) -> dict:
     poisoned = dict(batch, intrinsics=batch["intrinsics"].at[0, 0, 0, 0].set(jnp.nan))
     kept, nan_metrics = step(fresh(), poisoned)
   kept = _host(kept)
-  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a),
-                                                               jax.tree.leaves(b)))
   return {"state": _host(new), "loss": float(metrics["loss"]),
           "grad_norm": float(metrics["grad_norm"]), "ok": bool(metrics["update_ok"]),
           "nan_ok": bool(nan_metrics["update_ok"]), "nan_grad": float(nan_metrics["grad_norm"]),
-          "nan_unchanged": same(kept["params"], start["params"])
-          and same(kept["opt_state"], start["opt_state"]), "nan_step": int(kept["step"])}
+          "nan_unchanged": _equal(kept["params"], start["params"])
+          and _equal(kept["opt_state"], start["opt_state"]), "nan_step": int(kept["step"])}
 
 
 def sharded_step(cfg, model_config, params) -> dict:
@@ -109,10 +113,10 @@ def run() -> dict:
   result["sums"] = [float(np.abs(x).sum()) for x in jax.tree.leaves(state)]
   if reference:
     want = reference.pop("state")
-    pairs = lambda key: zip(jax.tree.leaves(state[key]), jax.tree.leaves(want[key]))
-    result["params_equal"] = all(np.array_equal(x, y) for x, y in pairs("params"))
+    result["params_equal"] = _equal(state["params"], want["params"])
     # Adam's moments after one step are (1 - b1) g and (1 - b2) g^2: per-leaf gradients.
+    moments = zip(jax.tree.leaves(state["opt_state"]), jax.tree.leaves(want["opt_state"]))
     result["moments_rel"] = max(float(np.abs(x - y).max() / (np.abs(y).max() + 1e-30))
-                                for x, y in pairs("opt_state") if y.size)
+                                for x, y in moments if y.size)
     result["reference"] = reference
   return result
