@@ -2,7 +2,7 @@ r"""Classical-mode calibration on real KITTI frames and rendered streets, single
 prints JSON.
 
   python benchmarks/classical_kitti.py [--folder kitti_object | --root DIR | --synthetic N]
-      [--mode both] [--trials 10] [--seed 0] [--min-frames 3]
+      [--first-seed 1] [--mode both] [--trials 10] [--seed 0] [--min-frames 3]
 
 Frames: the KITTI object folder `--folder` of ../shared/realdata (or any `--root` in that
 layout; P2 camera, calib file), or `--synthetic N` streets rendered as `make demo` renders
@@ -50,12 +50,12 @@ def kitti_frames(root: str) -> list[tuple]:
            s.T_cam0_scan.astype(np.float64)) for s in (source[i] for i in range(len(source)))]
 
 
-def synthetic_frames(n: int) -> list[tuple]:
-  """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds 1..n."""
+def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
+  """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds first..first+n-1."""
   from drs_vpt_jax.calibration_demo import SCENE
   from drs_vpt_jax.data import synthetic
   out = []
-  for seed in range(1, n + 1):
+  for seed in range(first, first + n):
     s = synthetic.render_sample(2 * seed + 1, SCENE)
     out.append((f"street_{seed}", s.images[0], s.intrinsics[0].astype(np.float64), s.points,
                 s.T_cam0_scan.astype(np.float64)))
@@ -140,13 +140,15 @@ def main():
   parser.add_argument("--folder", default="kitti_object", help="a folder of ../shared/realdata")
   parser.add_argument("--root", help="a KITTI object folder (instead of --folder)")
   parser.add_argument("--synthetic", type=int, help="this many rendered streets instead")
+  parser.add_argument("--first-seed", type=int, default=1,
+                      help="the first street's seed (tune on one range, report on another)")
   parser.add_argument("--mode", choices=("single", "multi", "both"), default="both")
   parser.add_argument("--trials", type=int, default=10, help="perturbations (per frame: single)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--min-frames", type=int, default=3,
                       help="the self-check's min_frames (1: single frames judged on their own)")
   args = parser.parse_args()
-  frames = (synthetic_frames(args.synthetic) if args.synthetic else
+  frames = (synthetic_frames(args.synthetic, args.first_seed) if args.synthetic else
             kitti_frames(args.root or os.path.join(REALDATA, args.folder)))
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",

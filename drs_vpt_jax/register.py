@@ -220,7 +220,7 @@ def run_classical(frames: list, rules: classical_check.CheckConfig) -> tuple[lis
                      f"initial guess, fewer than the {config.min_edge_points} it needs in at "
                      "least one frame (a scan with few depth discontinuities, or one that barely "
                      "overlaps the image)")
-  v = classical_check.check(c, frames, config, rules)
+  v = classical_check.check(c, frames, rules)
   verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
       "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
   shown = int(np.argmax(c.used))

@@ -29,8 +29,8 @@ def test_the_move_along_a_weak_direction_is_taken_back():
 def test_frames_whose_halves_disagree_are_rejected():
   """Four real KITTI frames of one calibration, the odd ones' scans turned by 1 deg (as if
   from another rig; both truths within the basin of the start): each half alone finds its own
-  correction (measured 0.14 and 1.05 deg from the first truth): the halves disagree by about
-  1 deg and the result is refused, the start kept."""
+  correction (measured 0.14 and 1.05 deg from the first truth): the halves, compared here from
+  4 frames, disagree by about 1 deg and the result is refused, the start kept."""
   import os
 
   from drs_vpt_jax.align import calibrate, classical, classical_check
@@ -54,7 +54,7 @@ def test_frames_whose_halves_disagree_are_rejected():
   config = classical.ClassicalConfig(start_steps=(1, 1, 0))
   result = calibrate.calibrate(frames, config)
   assert classical_check._subset_disagreement(frames, result, config)["rot_deg"] > 0.6
-  verdict = classical_check.check(result, frames, config)
+  verdict = classical_check.check(result, frames, classical_check.CheckConfig(min_subset_frames=4))
   assert verdict.status == "rejected", verdict.reason
   np.testing.assert_array_equal(verdict.T_cam_scan, np.stack([f.T_init for f in frames]))
 

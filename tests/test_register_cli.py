@@ -196,9 +196,8 @@ def test_classical_start_it_cannot_improve_is_returned_unchanged(tmp_path, capsy
 
 
 def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
-  """Accepted from one frame (--min-frames 1): its edges leave the translation loose (sigma
-  above 5 cm on every KITTI frame measured): it is reported and kept at the start; only the
-  rotation moves."""
+  """Accepted from one frame (--min-frames 1): its edges leave directions unconstrained (here,
+  measured: roll and t_z); they are named, and the result's move along them is taken back."""
   from drs_vpt_jax.align import classical
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
@@ -208,11 +207,11 @@ def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
                             min_frames=1, **STREET)) == 0
   record = json.load(open(out / "pose.json"))
   v = record["verdict"]
-  assert v["status"] == "unconstrained" and "translation" in v["unconstrained"]
+  assert v["status"] == "unconstrained" and v["unconstrained"]
   assert "one frame is weak evidence" in v["reason"]  # the user is told to give more frames
-  assert max(v["sigma"][k] for k in ("t_x", "t_y", "t_z")) > 0.05 and v["cost_result"] < v["cost_start"]
-  T, T0 = np.asarray(record["T_cam0_scan"]), np.asarray(record["T_init"])
-  np.testing.assert_allclose(T[:3, 3], T0[:3, 3])
+  assert v["cost_result"] < v["cost_start"] and set(v["sigma"]) == {
+      "t_x", "t_y", "t_z", "r_x", "r_y", "r_z"}
+  # Measured: 1.48 deg / 0.109 m -> 0.30 deg / 0.046 m.
   assert record["errors"]["result"]["rot_deg"] < record["errors"]["init"]["rot_deg"]
 
 
@@ -230,7 +229,7 @@ def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
   code = register.main(["--mode", "classical", "--source", "kitti_object", "--root", MORE,
                         "--init-pose", str(tmp_path / "guess.txt"), "--out", str(out)])
   record = json.load(open(out / "pose.json"))
-  # Measured: 1.48 -> 0.19 deg, "unconstrained: translation" (kept at the start), exit 0.
+  # Measured: see benchmarks/RESULTS.md (three frames together), exit 0.
   assert code == 0 and record["verdict"]["status"] != "rejected"
   assert "weak evidence" not in record["verdict"]["reason"]
   assert record["verdict"]["frames_used"] == [True] * 3 and len(record["frames"]) == 3

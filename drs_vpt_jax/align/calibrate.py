@@ -58,6 +58,7 @@ class Calibration(NamedTuple):
   edges: tuple[FrameEdges, ...]  # per frame
   used: np.ndarray  # [F] bool: the frame had min_edge_points and entered the solve
   canvas: tuple[int, int]  # (H', W') every frame's maps are padded to
+  config: ClassicalConfig  # the search it ran (`calibrate` picks `rig_search` for rigs)
 
 
 def _checked(frame: Frame, index: int | None) -> Frame:
@@ -129,8 +130,11 @@ def _solver(config: ClassicalConfig, canvas: tuple[int, int]):
 
 def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
             ) -> tuple[np.ndarray, list[PyramidLevel]]:
-  """Points [F, max_points, 3] (padding: zero weight, in front of the camera) and the levels."""
-  n = config.max_points
+  """Points [F, N, 3] (padding: zero weight, in front of the camera) and the levels; N is the
+  largest frame's edge-point count rounded up to a power of two (at least 64, at most
+  max_points), so the solve does not pay for padding and few shapes compile."""
+  most = max([len(e.points) for e in edges] + [1])
+  n = min(config.max_points, max(64, 1 << (most - 1).bit_length()))
   P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
   P[..., 2] = 1.0
   for f, e in enumerate(edges):
@@ -148,8 +152,7 @@ def _solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[i
   """All starts through the batched engine: (T_stages [S, F, 4, 4], cost) of the best, or None."""
   P, levels = stacked(edges, config)
   T_init = np.stack([f.T_init for f in frames])
-  starts = np.stack([classical.rotation(o) @ T_init for o in
-                     classical.start_rotations(config.start_spacing_deg, config.start_steps)])
+  starts = classical.start_poses(config)[:, None] @ T_init
   K = np.stack([f.K for f in frames])
   out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
                                 jnp.asarray(K, jnp.float32))
@@ -168,7 +171,8 @@ def correction_of(T: np.ndarray, T_init: np.ndarray) -> np.ndarray:
 
 def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig()
               ) -> Calibration:
-  """Refine the extrinsic of F >= 1 frames from their nearby guesses (module docstring).
+  """Refine the extrinsic of F >= 1 frames from their nearby guesses (module docstring); with
+  `classical.RIG_FRAMES` frames or more in the solve, by `config.rig_search()`.
 
   Raises ValueError naming a bad input (and its frame). Never returns NaN: on failure the
   guesses are returned, failed = True and cost = inf.
@@ -179,7 +183,10 @@ def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig
   canvas = tuple(int(max(s)) for s in zip(*(classical.canvas_hw(f.image.shape[:2],
                                                                  config.canvas_multiple)
                                             for f in frames)))
-  return solve(frames, tuple(frame_edges(f, canvas, config) for f in frames), canvas, config)
+  edges = tuple(frame_edges(f, canvas, config) for f in frames)
+  if sum(len(e.points) >= config.min_edge_points for e in edges) >= classical.RIG_FRAMES:
+    config = config.rig_search()
+  return solve(frames, edges, canvas, config)
 
 
 def solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[int, int],
@@ -195,8 +202,8 @@ def solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[in
   if solved is None:
     stages = np.broadcast_to(T_init, (len(config.stages),) + T_init.shape).copy()
     return Calibration(T_init.copy(), np.eye(4), stages, True, float("inf"), tuple(edges), used,
-                       canvas)
+                       canvas, config)
   T_kept, cost = solved
   D = [correction_of(T, T_init[used]) for T in T_kept]  # per stage
   stages = np.stack([d @ T_init for d in D])
-  return Calibration(stages[-1], D[-1], stages, False, cost, tuple(edges), used, canvas)
+  return Calibration(stages[-1], D[-1], stages, False, cost, tuple(edges), used, canvas, config)

@@ -5,7 +5,8 @@ depth discontinuities (occluding contours) should project onto image edges.
 
   image, per level (map size / image size in `level_scales`): grayscale, area-downsampled,
     Gaussian-smoothed Sobel magnitude thinned by non-maximum suppression; the strongest
-    `edge_fraction` of pixels are edges. The one-channel map is a truncated, lightly smoothed
+    `edge_fraction` of pixels are edges (optionally not texture: `edge_map`'s surround
+    suppression, off by default). The one-channel map is a truncated, lightly smoothed
     chamfer distance F_I = min(DT / tau, 1), DT the Euclidean distance (level pixels) to the
     nearest edge: linear near an edge, so a Gauss-Newton step moves a point by its distance,
     and flat beyond tau, so far clutter exerts no pull.
@@ -21,10 +22,12 @@ depth discontinuities (occluding contours) should project onto image edges.
 Residual per edge point: r = 0 - F_I(pi(K T P)) (one channel, so `normalize_features` is off:
 normalising a single channel would make it constant). The objective has a narrow basin (about
 half a degree) and rotation and translation trade off along a valley, so the search is
-  - multi-start: a grid of rotations about T_init (`start_steps` x `start_spacing_deg`), all
-    refined in one batched call, the lowest final cost wins;
+  - multi-start: a grid of rotations (`start_steps` x `start_spacing_deg`) crossed with a grid
+    of shifts (`start_shift_steps` x `start_shift_m`) about T_init, all refined in one batched
+    call, the lowest final cost wins;
   - staged: each stage is (level, free parameters); the others are held by a large damping.
-    Depth (t_z) is held in the default stages: one frame barely observes it.
+    Depth (t_z) is held in the default stages: a few frames barely observe it. Rigs of
+    RIG_FRAMES frames or more search shifts too and free all six (`rig_search`).
 The solve, over one frame or many frames of a rig, is `align.calibrate`; whether its result
 can be trusted, `align.classical_check`.
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
@@ -48,9 +51,11 @@ from drs_vpt_jax.align.gauss_newton import AlignConfig
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.data.transforms import in_view
 
+RIG_FRAMES = 8  # frames from which a rig's translation is solved and checked (by halves)
 FROZEN = 1e4  # Marquardt damping that holds a parameter (relative to its Hessian diagonal)
 # Free components of the twist (v_x, v_y, v_z, omega_x, omega_y, omega_z) per kind of stage.
-FREE = {"rot": (0, 0, 0, 1, 1, 1), "xy": (1, 1, 0, 0, 0, 0), "rot+xy": (1, 1, 0, 1, 1, 1)}
+FREE = {"rot": (0, 0, 0, 1, 1, 1), "xy": (1, 1, 0, 0, 0, 0), "rot+xy": (1, 1, 0, 1, 1, 1),
+        "all": (1, 1, 1, 1, 1, 1)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,18 +65,28 @@ class ClassicalConfig:
   edge_sigma: tuple[float, ...] = (1.0, 1.0)  # Gaussian smoothing before Sobel, level px
   edge_fraction: tuple[float, ...] = (0.1, 0.1)  # share of image pixels that are edges
   tau: tuple[float, ...] = (3.0, 3.0)  # chamfer truncation, level px
+  # Texture suppression (`edge_map`): an edge must exceed this x its surround's mean gradient
+  # (0: off); the surround's outer sigma is `surround_ratio` x edge_sigma. Off by default: 3
+  # helped kitti_object (median 0.49 -> 0.33 deg, three frames) and broke the held-out
+  # kitti_object_more (0.43 -> 1.27 deg), whose depth edges lie in foliage, which it removes.
+  surround_inhibition: float = 0.0
+  surround_ratio: float = 5.0
   dt_smoothing: float = 0.7  # Gaussian smoothing of the chamfer map, level px
-  # (level index, free parameters) in order; see FREE.
+  # (level index, free parameters) in order; see FREE. t_z is held: a few frames barely
+  # observe it (rigs of RIG_FRAMES frames or more solve it: `rig_search`).
   stages: tuple[tuple[int, str], ...] = ((0, "rot"), (0, "rot+xy"), (1, "rot+xy"))
   num_iters: int = 10  # Gauss-Newton iterations per stage
   robust: RobustKernel = RobustKernel("cauchy", 0.3)  # on r in [0, 1]
   damping: float = 1.0  # Marquardt lambda of the free parameters
   # Starts: rotations by i * spacing about the camera axes (x pitch, y yaw, z roll), |i| <=
-  # steps: 75. Roll moves pixels least, but leaving it to the local iterations (25 starts)
-  # lost 10 % of the three-frame KITTI trials (benchmarks/RESULTS.md).
+  # steps (75: leaving roll to the local iterations lost 10 % of the three-frame KITTI
+  # trials), each with every shift by i * start_shift_m along the camera axes, |i| <=
+  # start_shift_steps (none by default; `rig_search`: 27).
   start_spacing_deg: float = 0.75
   start_steps: tuple[int, int, int] = (2, 2, 1)
-  max_points: int = 3000  # edge-point budget (padded: fixed shapes)
+  start_shift_m: float = 0.1
+  start_shift_steps: tuple[int, int, int] = (0, 0, 0)
+  max_points: int = 3000  # edge-point budget per frame
   neighbours: int = 8  # k of the k-NN on viewing rays
   max_neighbour_deg: float = 1.0  # farther rays are not neighbours
   min_jump: float = 0.5  # metres
@@ -95,6 +110,16 @@ class ClassicalConfig:
       if not 0 <= level < n or free not in FREE:
         raise ValueError(f"stage ({level}, {free!r}): level must index level_scales and free "
                          f"be one of {sorted(FREE)}")
+
+  def rig_search(self) -> ClassicalConfig:
+    """This config searching and solving the translation too: for rigs of RIG_FRAMES frames
+    or more, whose even and odd halves can vouch for it (`align.classical_check`). All six
+    parameters free from the first stage, 9 start rotations x 27 start shifts: holding the
+    translation while the rotation converges let the rotation absorb a 10-20 cm offset and
+    stop 0.3-0.9 deg off on rendered rigs whose true pose had the lower cost
+    (benchmarks/RESULTS.md, "Classical mode, shifted starts")."""
+    return dataclasses.replace(self, stages=tuple((level, "all") for level, _ in self.stages),
+                               start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1))
 
   def align_config(self) -> AlignConfig:
     return AlignConfig(num_iters=self.num_iters, robust=self.robust, border=self.border,
@@ -145,22 +170,60 @@ def _thin(mag: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
   return np.where(keep, mag, 0.0)
 
 
+def _gradients(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+  smooth = ndimage.gaussian_filter(gray, sigma, mode="nearest") if sigma > 0 else gray
+  return ndimage.sobel(smooth, 1, mode="nearest"), ndimage.sobel(smooth, 0, mode="nearest")
+
+
 def edge_strength(gray: np.ndarray, sigma: float) -> np.ndarray:
   """Thinned Sobel magnitude [h, w] of the gray image smoothed by a Gaussian of `sigma` px."""
-  smooth = ndimage.gaussian_filter(gray, sigma, mode="nearest") if sigma > 0 else gray
-  gx = ndimage.sobel(smooth, 1, mode="nearest")
-  gy = ndimage.sobel(smooth, 0, mode="nearest")
+  gx, gy = _gradients(gray, sigma)
   return _thin(np.hypot(gx, gy), gx, gy)
 
 
-def chamfer_map(strength: np.ndarray, valid: np.ndarray, fraction: float, tau: float,
-                smoothing: float) -> np.ndarray:
-  """F_I = smooth(min(DT / tau, 1)) [h, w], DT to the strongest `fraction` of valid pixels."""
-  values = strength[valid]
-  threshold = max(np.quantile(values, 1.0 - fraction), 1e-6) if values.size else np.inf
-  edges = valid & (strength >= threshold)
+def surround_mean(magnitude: np.ndarray, inner: float, outer: float) -> np.ndarray:
+  """Mean of `magnitude` [h, w] over a ring about each pixel: the positive part of a difference
+  of Gaussians (sigmas `inner` < `outer` px), normalised to sum 1."""
+  r = int(np.ceil(3 * outer))
+  y, x = np.mgrid[-r:r + 1, -r:r + 1]
+  gauss = lambda s: np.exp(-(x * x + y * y) / (2 * s * s)) / s ** 2
+  ring = np.maximum(gauss(outer) - gauss(inner), 0.0)
+  return ndimage.convolve(magnitude, ring / ring.sum(), mode="nearest")
+
+
+def edge_map(gray: np.ndarray, valid: np.ndarray, sigma: float, fraction: float,
+             inhibition: float = 0.0, surround: float = 5.0, floor: float = 0.3) -> np.ndarray:
+  """Edges [h, w] bool: the strongest `fraction` of the valid pixels by thinned gradient
+  magnitude (`edge_strength`) among those that are not texture.
+
+  Texture (checkers, foliage, gravel, a tiled road seen far off) is edges among many edges:
+  a pixel is a candidate only if its magnitude exceeds `inhibition` x the mean magnitude on the
+  ring about it (`surround_mean`, sigmas `sigma` and `surround` x `sigma`): surround
+  suppression after Grigorescu, Petkov and Westenberg (IEEE TIP 2003). An occluding contour
+  has mostly flat image about it and survives; 0 turns the suppression off. Where texture
+  took most of the budget, the candidates that fill it must still reach `floor` x the
+  magnitude that would have been the threshold without suppression, so removing texture
+  does not promote noise.
+  """
+  gx, gy = _gradients(gray, sigma)
+  magnitude = np.hypot(gx, gy)
+  strength = _thin(magnitude, gx, gy)
+  if not valid.any():
+    return np.zeros(strength.shape, bool)
+  plain = max(np.quantile(strength[valid], 1.0 - fraction), 1e-6)
+  candidate = valid & (strength >= (floor * plain if inhibition > 0 else plain))
+  if inhibition > 0:
+    candidate &= strength > inhibition * surround_mean(magnitude, sigma, surround * sigma)
+  budget = max(int(fraction * valid.sum()), 1)
+  if candidate.sum() > budget:  # the strongest `budget` candidates
+    candidate &= strength >= np.partition(strength[candidate], -budget)[-budget]
+  return candidate
+
+
+def chamfer_map(edges: np.ndarray, tau: float, smoothing: float) -> np.ndarray:
+  """F_I = smooth(min(DT / tau, 1)) [h, w], DT the distance (px) to the nearest edge [h, w]."""
   if not edges.any():
-    return np.ones(strength.shape, np.float32)
+    return np.ones(edges.shape, np.float32)
   f = np.minimum(ndimage.distance_transform_edt(~edges) / tau, 1.0)
   return (ndimage.gaussian_filter(f, smoothing) if smoothing > 0 else f).astype(np.float32)
 
@@ -197,7 +260,8 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
     if abs(factor * scale - 1) > 1e-6 or ch % factor or cw % factor:
       raise ValueError(f"level scale {scale} must be 1/n with n dividing the canvas {ch}x{cw}")
     g, valid = _downsample(gray, factor), _downsample(inside, factor) > 0.999
-    f = chamfer_map(edge_strength(g, sigma), valid, frac, tau, config.dt_smoothing)
+    edges = edge_map(g, valid, sigma, frac, config.surround_inhibition, config.surround_ratio)
+    f = chamfer_map(edges, tau, config.dt_smoothing)
     feats.append(f[..., None])
     weights.append(valid.astype(np.float32))
   return feats, weights, (ch, cw)
@@ -278,11 +342,29 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
 # ---------------------------------------------------------------------------------- solver
 
 
-def start_rotations(spacing_deg: float, steps: tuple[int, int, int]) -> np.ndarray:
-  """Rotation vectors [S, 3] (rad, camera frame) i * spacing, |i_axis| <= steps; zero first."""
-  axes = [np.arange(-n, n + 1) * np.deg2rad(spacing_deg) for n in steps]
+def _grid(spacing: float, steps: tuple[int, int, int]) -> np.ndarray:
+  """Points [S, 3] i * spacing, |i_axis| <= steps, nearest the origin first (zero first)."""
+  axes = [np.arange(-n, n + 1) * spacing for n in steps]
   grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
   return grid[np.argsort(np.linalg.norm(grid, axis=1), kind="stable")]
+
+
+def start_rotations(spacing_deg: float, steps: tuple[int, int, int]) -> np.ndarray:
+  """Rotation vectors [S, 3] (rad, camera frame) i * spacing, |i_axis| <= steps; zero first."""
+  return _grid(np.deg2rad(spacing_deg), steps)
+
+
+def start_poses(config: ClassicalConfig) -> np.ndarray:
+  """Left perturbations [S, 4, 4] of T_init the search starts from: every start rotation with
+  every start shift (camera frame), the identity first."""
+  shifts = _grid(config.start_shift_m, config.start_shift_steps)
+  poses = []
+  for omega in start_rotations(config.start_spacing_deg, config.start_steps):
+    for t in shifts:
+      T = rotation(omega)
+      T[:3, 3] = t
+      poses.append(T)
+  return np.stack(poses)
 
 
 def rotation(omega: np.ndarray) -> np.ndarray:

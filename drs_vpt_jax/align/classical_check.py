@@ -15,9 +15,11 @@ better than its start:
     along it is taken back to the start (the edges do not say where it is) before the cost
     test, and the verdict says so;
   - sigma: per axis, sqrt(2 cost_rise diag(H^-1)) in metres and degrees: the move that raises
-    the mean cost by cost_rise (a scale, not a calibrated covariance). When the translation's
-    exceeds max_translation_sigma, as on every single KITTI frame measured (0.08-0.2 m), the
-    translation is kept at the start and only the rotation is refined;
+    the mean cost by cost_rise (a scale, not a calibrated covariance: three KITTI frames
+    improve the translation at sigmas of 0.15-0.2 m, and worsen it in 3 of 20 trials);
+  - the translation is accepted only where the halves below vouch for it (from
+    `min_subset_frames` frames, their translations within `max_subset_m`); else it is kept
+    at the start and only the rotation is refined (reported as `unconstrained: translation`);
   - agreement of independent subsets: each frame alone votes whether the result is better
     than the start (its own cost falls), and the votes must pass a one-sided sign test at
     `sign_level` (all of 3 or 5 frames, 7 of 8, 10 of 13): a pull that only some frames feel
@@ -25,10 +27,11 @@ better than its start:
     one weak frame among many may rise by chance. On the rendered rigs
     (benchmarks/classical_kitti.py --synthetic 8) this refused the results that ended worse
     and kept those that improved; and, with `min_subset_frames` frames or more, the even and
-    the odd frames are calibrated alone from the same start and their corrections must agree
-    within `max_subset_deg` (and `max_subset_m` where the translation is refined). Halves of
-    two or three frames disagree by 0.6-2.3 deg even where the joint result is good (the
-    rendered rigs), so the halves are compared only from 8 frames (halves of 4);
+    the odd frames are calibrated alone from the same start and their rotations must agree
+    within `max_subset_deg`. Halves of two or three frames disagree by 0.6-2.3 deg even where
+    the joint result is good (the rendered rigs), so the halves are compared only from 8
+    frames (halves of 4); halves of 6-7 rendered frames find minima of their own 0.1-0.17 m
+    off where the joint 13 are within 1 cm (their own cost below the truth's);
   - at least `min_frames` frames (3): one frame's cost and votes do not tell a better pose from
     a worse one often enough (see CheckConfig).
 """
@@ -46,7 +49,7 @@ import numpy as np
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import calibrate
 from drs_vpt_jax.align.calibrate import Calibration, Frame
-from drs_vpt_jax.align.classical import ClassicalConfig
+from drs_vpt_jax.align.classical import RIG_FRAMES, ClassicalConfig
 from drs_vpt_jax.align.gauss_newton import PyramidLevel, accumulate_normal_equations, batched
 from drs_vpt_jax.evaluation.metrics import geodesic_deg
 
@@ -56,12 +59,11 @@ AXES = ("t_x", "t_y", "t_z (along the optical axis)", "r_x (pitch)", "r_y (yaw)"
 
 @dataclasses.dataclass(frozen=True)
 class CheckConfig:
-  min_decrease: float = 0.05  # relative cost decrease a result must reach
+  min_decrease: float = 0.03  # relative cost decrease a result must reach
   weak_ratio: float = 1e-2  # eigenvalue / largest below this: an unconstrained direction
   cost_rise: float = 0.01  # sigma: the move that raises the mean cost (in [0, 1]) this much
-  max_translation_sigma: float = 0.05  # metres; above it the translation is kept at the start
   sign_level: float = 0.05  # the per-frame votes' sign test (all frames where it cannot reach)
-  min_subset_frames: int = 8  # frames in the solve from which the halves must agree
+  min_subset_frames: int = RIG_FRAMES  # frames in the solve from which the halves must agree
   max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
   max_subset_m: float = 0.05  # their translation difference, where the translation is refined
   # Frames a result needs to be accepted. One frame has no other to vote: its accepted results
@@ -132,18 +134,23 @@ class _Problem(NamedTuple):
     return float(np.median(cam[..., 2][w])) if w.any() else 1.0
 
 
-def _problem(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig) -> _Problem:
-  kept = np.flatnonzero(result.used)
+def _problem(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig,
+             subset: np.ndarray | None = None) -> _Problem:
+  """The used frames' problem, or that of the used frames among `subset` (indices)."""
+  used = result.used if subset is None else np.isin(np.arange(len(frames)), subset) & result.used
+  kept = np.flatnonzero(used)
   points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
   level = levels[config.stages[-1][0]]
   K = np.stack([np.asarray(frames[k].K, np.float32) for k in kept])
-  return _Problem(result.used, points, level,
+  return _Problem(used, points, level,
                   calibrate.level_intrinsics_of(jnp.asarray(K), result.canvas, level))
 
 
-def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig(),
-          rules: CheckConfig = CheckConfig()) -> Verdict:
-  """The verdict on a calibration of `frames` (module docstring); a failed one is rejected."""
+def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = CheckConfig()
+          ) -> Verdict:
+  """The verdict on a calibration of `frames` (module docstring), by the search it ran
+  (`result.config`); a failed one is rejected."""
+  config = result.config
   T_init = np.stack([np.asarray(f.T_init, np.float64) for f in frames])
   if result.failed:
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
@@ -153,15 +160,20 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
   H = problem.hessian(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
-  loose = max(sigma["t_x"], sigma["t_y"], sigma["t_z"]) > rules.max_translation_sigma
-  if loose:  # the edges do not pin the translation: the rotation alone is refined
+  # The translation is refined only where the halves vouch for it: with fewer frames (the
+  # search held t_z; `classical.rig_search`), or halves whose translations differ by more
+  # than max_subset_m, the rotation alone is.
+  subsets = {}
+  if result.used.sum() >= rules.min_subset_frames:
+    subsets = _subset_disagreement(frames, result, config)
+  loose = not subsets or subsets["trans_m"] > rules.max_subset_m
+  if loose:
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
   c1, f1 = problem.cost(T, config)
   frame_costs = np.stack([f0, f1], 1).tolist()
-  keep = lambda reason, subsets=None: Verdict("rejected", f"rejected: {reason}; the start is "
-                                              "kept", T_init, c0, c1, sigma, weak, subsets or {},
-                                              frame_costs)
+  keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
+                                c0, c1, sigma, weak, subsets, frame_costs)
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
@@ -170,17 +182,13 @@ def check(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig 
     return keep(f"the cost of frame(s) {', '.join(map(str, rose))} did not fall: "
                 f"{len(frame_costs) - len(rose)} of {len(frame_costs)} agree, {needed} needed "
                 f"(pooled {c0:.4f} -> {c1:.4f})")
-  subsets = {}
-  if result.used.sum() >= rules.min_subset_frames:
-    subsets = _subset_disagreement(frames, result, config)
-    if subsets["rot_deg"] > rules.max_subset_deg or (
-        not loose and subsets["trans_m"] > rules.max_subset_m):
-      return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
-                  f"{subsets['trans_m']:.3f} m", subsets)
+  if subsets and subsets["rot_deg"] > rules.max_subset_deg:
+    return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
+                f"{subsets['trans_m']:.3f} m")
   if len(frame_costs) < rules.min_frames:
     return keep(f"{len(frame_costs)} frame(s) cannot vouch for the result (cost {c0:.4f} -> "
                 f"{c1:.4f}; T_levels holds it): calibrate {rules.min_frames} or more frames of "
-                f"the rig together, or lower min_frames (register --min-frames)", subsets)
+                f"the rig together, or lower min_frames (register --min-frames)")
   caveat = ("; one frame is weak evidence: calibrate several frames of the rig together"
             if len(frame_costs) == 1 else "")
   if weak:
@@ -207,10 +215,19 @@ def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.
 
 def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: ClassicalConfig
                          ) -> dict[str, float]:
-  """The even and the odd used frames calibrated alone: their corrections' difference."""
+  """The even and the odd used frames calibrated alone: their corrections' difference.
+
+  A half's own search can miss its minimum (its multi-start is no wider than the joint one's):
+  where the joint result costs that half less than the half's own result, the half's best
+  known pose is the joint one, and its disagreement is no evidence against it.
+  """
   kept = np.flatnonzero(result.used)
-  D = [calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
-                       result.canvas, config).correction for half in (kept[0::2], kept[1::2])]
+  D = []
+  for half in (kept[0::2], kept[1::2]):  # by the joint's search, even for halves of 4
+    own = calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
+                          result.canvas, config)
+    joint_cost, _ = _problem(result, frames, config, half).cost(result.T_cam_scan, config)
+    D.append(result.correction if own.failed or joint_cost <= own.cost else own.correction)
   delta = D[0] @ np.linalg.inv(D[1])
   return {"rot_deg": float(geodesic_deg(delta[:3, :3])),
           "trans_m": float(np.linalg.norm(delta[:3, 3]))}
