@@ -1,6 +1,7 @@
 """Classical mode (hand-crafted edge features driving the GN engine): feature sanity on a step
 edge and on depth jumps, a rendered scene, bad input, and refinement on the real KITTI frames."""
 
+import dataclasses
 import os
 
 import jax.numpy as jnp
@@ -247,3 +248,14 @@ def test_kitti_refinement_does_not_degrade_translation(kitti_trials):
   # judging it is the self-check's work (min_frames).
   assert np.median(trans1) < np.median(trans0) + 0.01, (np.median(trans0), np.median(trans1))
   assert np.max(trans1) < 0.6
+
+
+def test_rig_search_frees_all_six_and_adds_shifted_starts():
+  config = classical.ClassicalConfig()
+  rig = config.rig_search()
+  assert all(free == "rot+xy" or free == "rot" for _, free in config.stages)  # t_z held
+  assert [level for level, _ in rig.stages] == [level for level, _ in config.stages]
+  assert {free for _, free in rig.stages} == {"all"} and classical.FREE["all"] == (1,) * 6
+  assert len(classical.start_poses(config)) == 75 and len(classical.start_poses(rig)) == 243
+  assert dataclasses.replace(rig, stages=config.stages, start_steps=config.start_steps,
+                             start_shift_steps=config.start_shift_steps) == config

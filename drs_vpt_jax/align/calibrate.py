@@ -11,7 +11,9 @@ frame with few depth edges in view simply adds little. Frames with fewer than
 
 The search is `align.classical`'s: a grid of start rotations about the guess (applied to every
 frame alike), all refined in one batched, jitted call; staged levels and free parameters;
-the lowest pooled cost wins. Image features and scan edges are computed once per frame on the
+the lowest pooled cost wins. A rig of `classical.RIG_FRAMES` frames or more in the solve also
+searches start shifts and solves the translation (`ClassicalConfig.rig_search`): enough frames
+pin it, and their halves can check it (`align.classical_check`). Image features and scan edges are computed once per frame on the
 host; the iterations are one compiled program per (frame count, canvas, config), so a frame
 costs about what one frame's refinement costs.
 """

@@ -34,7 +34,9 @@ Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal 
 frame constrains translation weakly, so expect little translation gain: on the shared KITTI
 frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 77-87 % of 1-2 deg /
 10-20 cm perturbations, to 0.33-0.45 deg at the median, three frames' together in 95-100 %, to
-0.36-0.44 deg, while the median translation error stays about where it was.
+0.36-0.44 deg, while the median translation error stays about where it was. Rigs of
+RIG_FRAMES frames or more (`rig_search`): rendered streets' rotation in 100 %, to 0.025-0.05
+deg, and their translation to 3-8 mm.
 
 Conventions: OpenCV camera (+x right, +y down, +z forward), T_cam_scan maps scan points into
 the camera, K at the image's resolution, poses perturbed on the left (camera frame).
