@@ -18,8 +18,9 @@ better than its start:
     the mean cost by cost_rise (a scale, not a calibrated covariance: three KITTI frames
     improve the translation at sigmas of 0.15-0.2 m, and worsen it in 3 of 20 trials);
   - the translation is accepted only where the halves below vouch for it (from
-    `min_subset_frames` frames, their translations within `max_subset_m`); else it is kept
-    at the start and only the rotation is refined (reported as `unconstrained: translation`);
+    `min_subset_frames` frames): each half's cost must fall by `min_decrease` from the
+    result's rotation at the start translation to the result itself; else the translation is
+    kept at the start and only the rotation is refined (`unconstrained: translation`);
   - agreement of independent subsets: each frame alone votes whether the result is better
     than the start (its own cost falls), and the votes must pass a one-sided sign test at
     `sign_level` (all of 3 or 5 frames, 7 of 8, 10 of 13): a pull that only some frames feel
@@ -30,8 +31,9 @@ better than its start:
     the odd frames are calibrated alone from the same start and their rotations must agree
     within `max_subset_deg`. Halves of two or three frames disagree by 0.6-2.3 deg even where
     the joint result is good (the rendered rigs), so the halves are compared only from 8
-    frames (halves of 4); halves of 6-7 rendered frames find minima of their own 0.1-0.17 m
-    off where the joint 13 are within 1 cm (their own cost below the truth's);
+    frames (halves of 4); their translations are not compared: halves of 6-7 rendered frames
+    find minima of their own 0.1-0.17 m off where the joint 13 are within 1 cm (their own
+    cost below the truth's);
   - at least `min_frames` frames (3): one frame's cost and votes do not tell a better pose from
     a worse one often enough (see CheckConfig).
 """
@@ -67,7 +69,6 @@ class CheckConfig:
   sign_level: float = 0.05  # the per-frame votes' sign test (all frames where it cannot reach)
   min_subset_frames: int = RIG_FRAMES  # frames in the solve from which the halves must agree
   max_subset_deg: float = 0.5  # rotation between the even and the odd frames' corrections
-  max_subset_m: float = 0.05  # their translation difference, where the translation is refined
   # Frames a result needs to be accepted. One frame has no other to vote: its accepted results
   # were worse than their start in 17-21 % of the KITTI trials, three frames' in 0 of 35
   # (benchmarks/RESULTS.md). 1 accepts a single frame on its cost test alone.
@@ -87,7 +88,9 @@ class Verdict(NamedTuple):
   cost_result: float
   sigma: dict[str, float]  # per axis: t_* in metres, r_* in degrees
   weak: tuple[str, ...]  # the unconstrained directions' dominant axes
-  subsets: dict[str, float]  # the halves' disagreement (rot_deg, trans_m); empty if not run
+  # the halves' disagreement (rot_deg, trans_m) and, per half, whether the translation lowers
+  # its cost (translation_falls); empty if not run
+  subsets: dict
   frame_costs: list  # per used frame [cost at the start, at the result]
 
 
@@ -162,13 +165,13 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   H = problem.hessian(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
-  # The translation is refined only where the halves vouch for it: with fewer frames (the
-  # search held t_z; `classical.rig_search`), or halves whose translations differ by more
-  # than max_subset_m, the rotation alone is.
+  # The translation is refined only where both halves vouch for it; with fewer frames (the
+  # search held t_z; `classical.rig_search`) or a half that does not, the rotation alone is.
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
     subsets = _subset_disagreement(frames, result, config)
-  loose = not subsets or subsets["trans_m"] > rules.max_subset_m
+    subsets["translation_falls"] = _halves_prefer_translation(frames, result, T_init, rules)
+  loose = not subsets or not all(subsets["translation_falls"])
   if loose:
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
@@ -213,6 +216,22 @@ def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.
   if keep_translation:
     T[:, :3, 3] = T_init[:, :3, 3]
   return T
+
+
+def _halves_prefer_translation(frames: Sequence[Frame], result: Calibration, T_init: np.ndarray,
+                               rules: CheckConfig) -> list[bool]:
+  """Per half (even, odd used frames): does the result's translation lower that half's cost
+  by min_decrease against the same rotation at the start translation? Halves of 6-7
+  rendered frames solved alone find minima of their own 0.1 m off where all 13 frames are
+  within 1 cm, so their own minima cannot judge the translation; their costs can."""
+  config, kept = result.config, np.flatnonzero(result.used)
+  T_kept = _corrected(result.correction, T_init, True)
+  falls = []
+  for half in (kept[0::2], kept[1::2]):
+    problem = _problem(result, frames, config, half)
+    c_moved, c_kept = (problem.cost(T, config)[0] for T in (result.T_cam_scan, T_kept))
+    falls.append(bool(c_moved < c_kept * (1.0 - rules.min_decrease)))
+  return falls
 
 
 def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: ClassicalConfig
