@@ -139,9 +139,11 @@ class _Problem(NamedTuple):
     return float(np.median(cam[..., 2][w])) if w.any() else 1.0
 
 
-def _problem(result: Calibration, frames: Sequence[Frame], config: ClassicalConfig,
-             subset: np.ndarray | None = None) -> _Problem:
-  """The used frames' problem, or that of the used frames among `subset` (indices)."""
+def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | None = None
+             ) -> _Problem:
+  """The used frames' problem, or that of the used frames among `subset` (indices), under the
+  search the result ran (`result.config`)."""
+  config = result.config
   used = result.used if subset is None else np.isin(np.arange(len(frames)), subset) & result.used
   kept = np.flatnonzero(used)
   points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
@@ -160,7 +162,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if result.failed:
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
                    "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
-  problem = _problem(result, frames, config)
+  problem = _problem(result, frames)
   c0, f0 = problem.cost(T_init, config)
   H = problem.hessian(result.T_cam_scan, config)
   depth = problem.median_depth(result.T_cam_scan)
@@ -169,7 +171,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   # search held t_z; `classical.rig_search`) or a half that does not, the rotation alone is.
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
-    subsets = _subset_disagreement(frames, result, config)
+    subsets = _subset_disagreement(frames, result)
     subsets["translation_falls"] = _halves_prefer_translation(frames, result, T_init, rules)
   loose = not subsets or not all(subsets["translation_falls"])
   if loose:
@@ -228,14 +230,13 @@ def _halves_prefer_translation(frames: Sequence[Frame], result: Calibration, T_i
   T_kept = _corrected(result.correction, T_init, True)
   falls = []
   for half in (kept[0::2], kept[1::2]):
-    problem = _problem(result, frames, config, half)
+    problem = _problem(result, frames, half)
     c_moved, c_kept = (problem.cost(T, config)[0] for T in (result.T_cam_scan, T_kept))
     falls.append(bool(c_moved < c_kept * (1.0 - rules.min_decrease)))
   return falls
 
 
-def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: ClassicalConfig
-                         ) -> dict[str, float]:
+def _subset_disagreement(frames: Sequence[Frame], result: Calibration) -> dict[str, float]:
   """The even and the odd used frames calibrated alone: their corrections' difference.
 
   A half's own search can miss its minimum (its multi-start is no wider than the joint one's):
@@ -246,8 +247,8 @@ def _subset_disagreement(frames: Sequence[Frame], result: Calibration, config: C
   D = []
   for half in (kept[0::2], kept[1::2]):  # by the joint's search, even for halves of 4
     own = calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
-                          result.canvas, config)
-    joint_cost, _ = _problem(result, frames, config, half).cost(result.T_cam_scan, config)
+                          result.canvas, result.config)
+    joint_cost, _ = _problem(result, frames, half).cost(result.T_cam_scan, result.config)
     D.append(result.correction if own.failed or joint_cost <= own.cost else own.correction)
   delta = D[0] @ np.linalg.inv(D[1])
   return {"rot_deg": float(geodesic_deg(delta[:3, :3])),
