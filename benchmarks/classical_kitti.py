@@ -1,13 +1,18 @@
 r"""Classical-mode calibration on real KITTI frames and rendered streets, single- and multi-frame;
 prints JSON.
 
-  python benchmarks/classical_kitti.py [--folder kitti_object | --root DIR | --synthetic N]
-      [--first-seed 1] [--mode both] [--trials 10] [--seed 0] [--min-frames 3]
+  python benchmarks/classical_kitti.py [--folder kitti_object ... | --source S --root DIR
+      [--option key=value] [--frames 0:50:5] | --synthetic N [--first-seed 1]] [--mode both]
+      [--trials 10] [--seed 0] [--min-frames 3]
 
-Frames: the KITTI object folder `--folder` of ../shared/realdata (or any `--root` in that
-layout; P2 camera, calib file), or `--synthetic N` streets rendered as `make demo` renders
-them (data/synthetic.py: 64-beam LiDAR on the KITTI-like mount, exact ground truth, each
-scene's mount jittered). A trial is a random left perturbation of the true T_cam_scan: rotation
+Frames: the KITTI object folders `--folder` of ../shared/realdata (repeat it to pool several,
+e.g. all the real frames here: --folder kitti_object --folder kitti_object_more); or the items
+`--frames` of any dataset reader, as `register --mode classical` reads them (e.g. `--source
+kitti_raw --root 2011_09_26 --option drives=2011_09_26_drive_0005_sync --frames 0:150:10`,
+a drive's frames sharing one calibration; `--source kitti_object --root DIR --option
+split=training`); or `--synthetic N` streets rendered as `make demo` renders them
+(data/synthetic.py: 64-beam LiDAR on the KITTI-like mount, exact ground truth, each scene's
+mount jittered). A trial is a random left perturbation of the true T_cam_scan: rotation
 U(1, 2) deg about a random axis, translation U(10, 20) cm along a random direction (camera
 frame).
   single: each frame alone, `--trials` perturbations per frame;
@@ -46,8 +51,25 @@ def kitti_frames(root: str) -> list[tuple]:
   """[(name, image, K, points, T_true)] of a KITTI object folder."""
   from drs_vpt_jax.data import kitti
   source = kitti.KittiObject(root)
+  return _frames([source[i] for i in range(len(source))])
+
+
+def source_frames(args: argparse.Namespace) -> list[tuple]:
+  """The frames of `register.source_frames` (--source, --root, --option, --frames)."""
+  from drs_vpt_jax import register
+  return _frames(register.source_frames(args))
+
+
+def _frames(samples: list) -> list[tuple]:
+  """[(name, image, K, points, T_true)] of a reader's samples (view 0 each)."""
   return [(s.frames[0], s.images[0], s.intrinsics[0].astype(np.float64), s.points,
-           s.T_cam0_scan.astype(np.float64)) for s in (source[i] for i in range(len(source)))]
+           s.T_cam0_scan.astype(np.float64)) for s in samples]
+
+
+def folder_frames(folders: list[str]) -> list[tuple]:
+  """kitti_frames of the ../shared/realdata folders; names prefixed by the folder if several."""
+  return [(f"{folder}/{name}" if len(folders) > 1 else name, *rest) for folder in folders
+          for name, *rest in kitti_frames(os.path.join(REALDATA, folder))]
 
 
 def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
@@ -137,8 +159,14 @@ def _accepted_worse(rows: list[dict]) -> float:
 
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--folder", default="kitti_object", help="a folder of ../shared/realdata")
-  parser.add_argument("--root", help="a KITTI object folder (instead of --folder)")
+  parser.add_argument("--folder", action="append", default=[],
+                      help="a KITTI object folder of ../shared/realdata (repeat to pool several; "
+                           "default kitti_object)")
+  parser.add_argument("--source", help="a dataset reader's kind (instead of --folder), as "
+                                       "register --source")
+  parser.add_argument("--root", help="the --source reader's dataset folder")
+  parser.add_argument("--option", action="append", default=[], help="--source argument key=value")
+  parser.add_argument("--frames", help="items of --source: i,j,k or start:stop[:step]")
   parser.add_argument("--synthetic", type=int, help="this many rendered streets instead")
   parser.add_argument("--first-seed", type=int, default=1,
                       help="the first street's seed (tune on one range, report on another)")
@@ -148,8 +176,13 @@ def main():
   parser.add_argument("--min-frames", type=int, default=3,
                       help="the self-check's min_frames (1: single frames judged on their own)")
   args = parser.parse_args()
+  if sum(map(bool, (args.synthetic, args.source, args.folder))) > 1:
+    parser.error("give one of --folder, --source or --synthetic")
+  if args.root and not args.source:
+    parser.error("--root needs --source (e.g. --source kitti_object --root DIR)")
   frames = (synthetic_frames(args.synthetic, args.first_seed) if args.synthetic else
-            kitti_frames(args.root or os.path.join(REALDATA, args.folder)))
+            source_frames(args) if args.source else
+            folder_frames(args.folder or ["kitti_object"]))
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}

@@ -155,6 +155,8 @@ def test_raw_day_gives_the_object_layouts_pairs(tmp_path):
     np.testing.assert_allclose(a.intrinsics, b.intrinsics, rtol=1e-12)
     np.testing.assert_allclose(a.T_cam0_scan, b.T_cam0_scan, atol=1e-12)
     assert a.scene == DRIVE and a.frames == (f"image_02/{i:010d}",)
+  # One drive by name (`--option drives=NAME` parses to a string) is that drive, not its letters.
+  assert kitti.KittiRaw(str(tmp_path / "2011_09_26"), drives=DRIVE).index == raw.index
   with pytest.raises(BadSample, match="no drive folder"):
     kitti.KittiRaw(str(tmp_path / "2011_09_26"), drives=("2011_09_26_drive_0002_sync",))
   os.remove(tmp_path / "2011_09_26" / "calib_velo_to_cam.txt")

@@ -177,7 +177,8 @@ class KittiRaw:
                                                   np.hstack([velo["R"], velo["T"]]))
     found = sorted(d for d in os.listdir(root) if "_drive_" in d and
                    os.path.isdir(os.path.join(root, d)))
-    drives = tuple(drives) if drives is not None else tuple(found)
+    drives = (tuple(found) if drives is None else (drives,) if isinstance(drives, str)
+              else tuple(drives))  # one name (e.g. --option drives=NAME) or several
     if not drives or set(drives) - set(found):
       raise BadSample(f"{DATASET}: no drive folder {sorted(set(drives) - set(found)) or ''} "
                       f"under {root} (found {found})")
