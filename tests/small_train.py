@@ -101,10 +101,24 @@ def sharded_step(cfg, model_config, params) -> dict:
           "grad_norm": float(metrics["grad_norm"].addressable_data(0)), "state": _host(new)}
 
 
+def one_cache_key_for_all_processes() -> None:
+  """Key the persistent compile cache by the global devices' kinds, as both processes see
+  them, not by the CPU topology's fingerprint, which each process's client computes from its
+  own view (measured: 8125800540313536787 in process 0, 13232234525524522537 in process 1, the
+  same 2 x 2 devices). Only process 0 writes the cache, so with jax's key process 1 never found
+  the step process 0 compiled and compiled it cold on every run (about 100 s, benchmarks/
+  RESULTS.md "Test suite"). jax on GPU shares one executable between processes the same way
+  (its key strips the device assignment there). What process 1 then runs is checked as before:
+  both processes' results equal each other and the one-device reference."""
+  from jax._src import cache_key  # noqa: PLC0415
+  cache_key._hash_accelerator_config = cache_key._hash_devices
+
+
 def run() -> dict:
   """This process's side of the two-process test. Process 0 computes the reference first
   (the other compiles its step meanwhile) and compares; both report their state's per-leaf
   sums, which one SPMD program makes equal."""
+  one_cache_key_for_all_processes()
   cfg, model_config = small_config()
   params = train.init_params(cfg, model_config, jax.random.key(cfg.seed))
   reference = one_device_reference(cfg, model_config, params) if jax.process_index() == 0 else {}
