@@ -18,12 +18,19 @@ if CHEAP_CODEGEN not in os.environ.get("XLA_FLAGS", ""):
 OPTIMISED_CODEGEN = {"xla_backend_optimization_level": 3,
                      "xla_llvm_disable_expensive_passes": False}
 
+# The persistent compile cache (DRS_VPT_JAX_CACHE moves it), in the environment before jax
+# starts, so that the training runs and CLIs the tests start as subprocesses share it. Every
+# program is cached, however fast it compiles: the tests compile some 4,000 programs under 0.5 s
+# each (191 s of `make test-fast`'s 2 x 6.5 minutes, measured with jax's compile events), and
+# loading them beats compiling them again: `make test-fast`, warm, 395 -> 319 s side by side;
+# the first run after a change pays about a minute more to write them (benchmarks/RESULTS.md,
+# "Test suite").
+CACHE_DIR = os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla"))
+os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
-
-jax.config.update("jax_compilation_cache_dir",
-                  os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 # The hang guard of every test that waits on a subprocess: an hour. The longest such wait

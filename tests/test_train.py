@@ -16,7 +16,6 @@ import numpy as np
 from conftest import CHEAP_CODEGEN, HANG_GUARD_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.path.expanduser(os.environ.get("DRS_VPT_JAX_CACHE", "~/.cache/drs_vpt_jax/xla"))
 # A small synthetic run: one 56 x 70 view, 300 points, no evaluation, no FLOP count.
 SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
          "--config.data.pipeline.image_hw=(56, 70)", "--config.data.pipeline.point_budget=300",
@@ -25,10 +24,10 @@ SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
 
 
 def _env(**extra):
-  # Every run that is compared compiles with the same flags (conftest.CHEAP_CODEGEN).
-  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
-             JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=ROOT, XLA_FLAGS=CHEAP_CODEGEN)
+  # Every run that is compared compiles with the same flags (conftest.CHEAP_CODEGEN); the
+  # compile cache comes with os.environ (conftest).
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", PYTHONPATH=ROOT,
+             XLA_FLAGS=CHEAP_CODEGEN)
   return env | extra
 
 
