@@ -52,7 +52,6 @@ class FrameEdges(NamedTuple):
 
 
 class Calibration(NamedTuple):
-  T_cam_scan: np.ndarray  # [F, 4, 4] = correction @ T_init,f; the guesses where failed
   correction: np.ndarray  # [4, 4] the shared left correction D (identity where failed)
   T_stages: np.ndarray  # [S, F, 4, 4] after each stage (of the winning start)
   failed: bool  # no frame with enough edge points, or no start solved without a failure
@@ -61,6 +60,11 @@ class Calibration(NamedTuple):
   used: np.ndarray  # [F] bool: the frame had min_edge_points and entered the solve
   canvas: tuple[int, int]  # (H', W') every frame's maps are padded to
   config: ClassicalConfig  # the search it ran (`calibrate` picks `rig_search` for rigs)
+
+  @property
+  def T_cam_scan(self) -> np.ndarray:
+    """[F, 4, 4] = correction @ T_init,f after the last stage; the guesses where failed."""
+    return self.T_stages[-1]
 
 
 def _checked(frame: Frame, index: int | None) -> Frame:
@@ -203,9 +207,8 @@ def solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[in
     solved = _solve([frames[k] for k in kept], [edges[k] for k in kept], canvas, config)
   if solved is None:
     stages = np.broadcast_to(T_init, (len(config.stages),) + T_init.shape).copy()
-    return Calibration(T_init.copy(), np.eye(4), stages, True, float("inf"), tuple(edges), used,
-                       canvas, config)
+    return Calibration(np.eye(4), stages, True, float("inf"), tuple(edges), used, canvas, config)
   T_kept, cost = solved
   D = [correction_of(T, T_init[used]) for T in T_kept]  # per stage
   stages = np.stack([d @ T_init for d in D])
-  return Calibration(stages[-1], D[-1], stages, False, cost, tuple(edges), used, canvas, config)
+  return Calibration(D[-1], stages, False, cost, tuple(edges), used, canvas, config)
