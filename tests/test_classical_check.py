@@ -53,7 +53,8 @@ def test_frames_whose_halves_disagree_are_rejected():
     frames.append(calibrate.Frame(s.images[0], s.intrinsics[0], points, D @ T))
   config = classical.ClassicalConfig(start_steps=(1, 1, 0))
   result = calibrate.calibrate(frames, config)
-  assert classical_check._subset_disagreement(frames, result)["rot_deg"] > 0.6
+  halves = classical_check._halves(result, frames)
+  assert classical_check._subset_disagreement(frames, result, halves)["rot_deg"] > 0.6
   verdict = classical_check.check(result, frames, classical_check.CheckConfig(min_subset_frames=4))
   assert verdict.status == "rejected", verdict.reason
   np.testing.assert_array_equal(verdict.T_cam_scan, np.stack([f.T_init for f in frames]))

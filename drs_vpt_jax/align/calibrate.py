@@ -13,9 +13,9 @@ The search is `align.classical`'s: a grid of start rotations about the guess (ap
 frame alike), all refined in one batched, jitted call; staged levels and free parameters;
 the lowest pooled cost wins. A rig of `classical.RIG_FRAMES` frames or more in the solve also
 searches start shifts and solves the translation (`ClassicalConfig.rig_search`): enough frames
-pin it, and their halves can check it (`align.classical_check`). Image features and scan edges are computed once per frame on the
-host; the iterations are one compiled program per (frame count, canvas, config), so a frame
-costs about what one frame's refinement costs.
+pin it, and their halves can check it (`align.classical_check`). Image features and scan
+edges are computed once per frame on the host; the iterations are one compiled program per
+(frame count, canvas, config), so a frame costs about what one frame's refinement costs.
 """
 
 from __future__ import annotations

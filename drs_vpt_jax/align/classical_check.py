@@ -120,17 +120,19 @@ class _Problem(NamedTuple):
   points: np.ndarray  # [F_used, N, 3]
   level: PyramidLevel
   K: jax.Array  # [F_used, 3, 3] of the level
+  config: ClassicalConfig  # the search the result ran
 
   def _args(self, T: np.ndarray) -> tuple:
-    return jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points), self.level, self.K
+    return (jnp.asarray(T[self.used], jnp.float32), jnp.asarray(self.points), self.level, self.K,
+            self.config)
 
-  def cost(self, T: np.ndarray, config: ClassicalConfig) -> tuple[float, np.ndarray]:
+  def cost(self, T: np.ndarray) -> tuple[float, np.ndarray]:
     """(pooled mean cost, each used frame's mean cost) under T [F, 4, 4]."""
-    c, per_frame = _costs(*self._args(T), config)
+    c, per_frame = _costs(*self._args(T))
     return float(c), np.asarray(per_frame, np.float64)
 
-  def hessian(self, T: np.ndarray, config: ClassicalConfig) -> np.ndarray:
-    return np.asarray(_hessian(*self._args(T), config), np.float64)
+  def hessian(self, T: np.ndarray) -> np.ndarray:
+    return np.asarray(_hessian(*self._args(T)), np.float64)
 
   def median_depth(self, T: np.ndarray) -> float:
     """Of the weighted edge points in their cameras under T [F, 4, 4]."""
@@ -150,34 +152,34 @@ def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | 
   level = levels[config.stages[-1][0]]
   K = np.stack([np.asarray(frames[k].K, np.float32) for k in kept])
   return _Problem(used, points, level,
-                  calibrate.level_intrinsics_of(jnp.asarray(K), result.canvas, level))
+                  calibrate.level_intrinsics_of(jnp.asarray(K), result.canvas, level), config)
 
 
 def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = CheckConfig()
           ) -> Verdict:
   """The verdict on a calibration of `frames` (module docstring), by the search it ran
   (`result.config`); a failed one is rejected."""
-  config = result.config
   T_init = np.stack([np.asarray(f.T_init, np.float64) for f in frames])
   if result.failed:
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
                    "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
   problem = _problem(result, frames)
-  c0, f0 = problem.cost(T_init, config)
-  H = problem.hessian(result.T_cam_scan, config)
+  c0, f0 = problem.cost(T_init)
+  H = problem.hessian(result.T_cam_scan)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
   # The translation is refined only where both halves vouch for it; with fewer frames (the
   # search held t_z; `classical.rig_search`) or a half that does not, the rotation alone is.
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
-    subsets = _subset_disagreement(frames, result)
-    subsets["translation_falls"] = _halves_prefer_translation(frames, result, T_init, rules)
+    halves = _halves(result, frames)
+    subsets = _subset_disagreement(frames, result, halves)
+    subsets["translation_falls"] = _halves_prefer_translation(result, halves, T_init, rules)
   loose = not subsets or not all(subsets["translation_falls"])
   if loose:
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
-  c1, f1 = problem.cost(T, config)
+  c1, f1 = problem.cost(T)
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
@@ -220,35 +222,41 @@ def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.
   return T
 
 
-def _halves_prefer_translation(frames: Sequence[Frame], result: Calibration, T_init: np.ndarray,
+def _halves(result: Calibration, frames: Sequence[Frame]) -> list[tuple[np.ndarray, _Problem]]:
+  """The even and the odd used frames: (their indices, their problem) each."""
+  kept = np.flatnonzero(result.used)
+  return [(half, _problem(result, frames, half)) for half in (kept[0::2], kept[1::2])]
+
+
+def _halves_prefer_translation(result: Calibration, halves: list, T_init: np.ndarray,
                                rules: CheckConfig) -> list[bool]:
-  """Per half (even, odd used frames): does the result's translation lower that half's cost
-  by min_decrease against the same rotation at the start translation? Halves of 6-7
-  rendered frames solved alone find minima of their own 0.1 m off where all 13 frames are
-  within 1 cm, so their own minima cannot judge the translation; their costs can."""
-  config, kept = result.config, np.flatnonzero(result.used)
+  """Per half ((indices, _Problem) of the even and the odd used frames): does the result's
+  translation lower that half's cost by min_decrease against the same rotation at the start
+  translation? Halves of 6-7 rendered frames solved alone find minima of their own 0.1 m off
+  where all 13 frames are within 1 cm, so their own minima cannot judge the translation;
+  their costs can."""
   T_kept = _corrected(result.correction, T_init, True)
   falls = []
-  for half in (kept[0::2], kept[1::2]):
-    problem = _problem(result, frames, half)
-    c_moved, c_kept = (problem.cost(T, config)[0] for T in (result.T_cam_scan, T_kept))
+  for _, problem in halves:
+    c_moved, c_kept = (problem.cost(T)[0] for T in (result.T_cam_scan, T_kept))
     falls.append(bool(c_moved < c_kept * (1.0 - rules.min_decrease)))
   return falls
 
 
-def _subset_disagreement(frames: Sequence[Frame], result: Calibration) -> dict[str, float]:
-  """The even and the odd used frames calibrated alone: their corrections' difference.
+def _subset_disagreement(frames: Sequence[Frame], result: Calibration, halves: list
+                         ) -> dict[str, float]:
+  """The even and the odd used frames (`halves`: (indices, _Problem) each) calibrated alone:
+  their corrections' difference.
 
   A half's own search can miss its minimum (its multi-start is no wider than the joint one's):
   where the joint result costs that half less than the half's own result, the half's best
   known pose is the joint one, and its disagreement is no evidence against it.
   """
-  kept = np.flatnonzero(result.used)
   D = []
-  for half in (kept[0::2], kept[1::2]):  # by the joint's search, even for halves of 4
+  for half, problem in halves:  # by the joint's search, even for halves of 4
     own = calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
                           result.canvas, result.config)
-    joint_cost, _ = _problem(result, frames, half).cost(result.T_cam_scan, result.config)
+    joint_cost, _ = problem.cost(result.T_cam_scan)
     D.append(result.correction if own.failed or joint_cost <= own.cost else own.correction)
   delta = D[0] @ np.linalg.inv(D[1])
   return {"rot_deg": float(geodesic_deg(delta[:3, :3])),
