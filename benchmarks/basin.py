@@ -61,7 +61,6 @@ def classical_refine(batch: dict, T_start: np.ndarray, e: int) -> np.ndarray:
 
 def load(checkpoint: str):
   """(training config, model, params) of a workdir's latest checkpoint."""
-  import jax  # noqa: PLC0415
   import ml_collections  # noqa: PLC0415
 
   from drs_vpt_jax.checkpoint import Checkpointer  # noqa: PLC0415
@@ -70,8 +69,7 @@ def load(checkpoint: str):
   try:
     step, cfg = ckpt.read_config()
     config = drs_vpt.preset(cfg["model"]["preset"], cfg["model"]["overrides"])
-    abstract = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
-    params = ckpt.restore_params(step, abstract)
+    params = ckpt.restore_params(step, drs_vpt.abstract_params(config))
   finally:
     ckpt.close()
   return ml_collections.ConfigDict(cfg), drs_vpt.DRSVPT(config), params, step

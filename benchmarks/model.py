@@ -65,7 +65,7 @@ def _flops(config, num_voxels: int) -> dict:
                        normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)))
   images = jax.ShapeDtypeStruct((1, 4, 392, 518, 3), jnp.float32)
   K = jax.ShapeDtypeStruct((1, 4, 3, 3), jnp.float32)
-  params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))
+  params = {"params": drs_vpt.abstract_params(config)}
   scan = jax.tree.map(jnp.asarray, scan)
   model = drs_vpt.DRSVPT(cost_config)
   c = cost_config

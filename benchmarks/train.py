@@ -109,7 +109,7 @@ def _full_flops() -> float:
            "depth": jnp.ones((1, 4, 392, 518)), "has_depth": jnp.ones(1, bool),
            "T_cam0_cami": jnp.broadcast_to(jnp.eye(4), (1, 4, 4, 4)),
            "T_cam0_scan": jnp.eye(4)[None], "is_metric": jnp.ones(1, bool), "scan": scan}
-  params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
+  params = drs_vpt.abstract_params(config)
   return train.step_flops(config, {"params": params}, batch, losses.LossConfig())
 
 

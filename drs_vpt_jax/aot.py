@@ -26,6 +26,7 @@ Prints a table and one JSON object; exits 1 if the first train program does not 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -44,6 +45,7 @@ from absl import app, flags  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec as P  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
@@ -70,6 +72,21 @@ def topology(name: str) -> tuple[list, float]:
   devices = topologies.get_topology_desc(platform="tpu", topology_name=name).devices
   hbm, cores = CHIPS[chip]
   return devices, hbm * GIB * getattr(devices[0], "num_cores", 1) / cores
+
+
+@contextlib.contextmanager
+def uncached():
+  """The persistent compile cache off for what compiles inside: a compile-only TPU client
+  cannot load an executable, so jax would write each TPU program to the cache and, on every
+  later compile, fail to read it back (a warning) and compile it again."""
+  enabled = jax.config.jax_enable_compilation_cache
+  jax.config.update("jax_enable_compilation_cache", False)
+  compilation_cache.reset_cache()  # jax decides once per process whether the cache is used
+  try:
+    yield
+  finally:
+    jax.config.update("jax_enable_compilation_cache", enabled)
+    compilation_cache.reset_cache()
 
 
 def _abstract(tree: Any, shardings: Any) -> Any:
@@ -116,8 +133,8 @@ def model_config_for(cfg, remat: str | None) -> drs_vpt.DRSVPTConfig:
 def _training(cfg, devices: list, remat: str | None):
   model_config = model_config_for(cfg, remat)
   mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, devices=devices)
-  params = jax.eval_shape(lambda: drs_vpt.init_params(model_config, jax.random.key(0)))
-  state, shardings, step = train.build_training(cfg, model_config, mesh, params["params"])
+  params = drs_vpt.abstract_params(model_config)
+  state, shardings, step = train.build_training(cfg, model_config, mesh, params)
   return model_config, mesh, _abstract(state, shardings), step
 
 
@@ -135,7 +152,9 @@ def compile_train(cfg, devices: list, per_device_batch: int, views: int,
   model_config, mesh, state, step = _training(cfg, devices, remat)
   batch = _abstract_batch(cfg, model_config, mesh, per_device_batch, views)
   with jax.set_mesh(mesh):  # attention's shard_map needs the mesh while tracing
-    return step.lower(state, batch).compile(), state, mesh
+    lowered = step.lower(state, batch)
+  with uncached():
+    return lowered.compile(), state, mesh
 
 
 def analyse_or_refusal(compile_fn, hbm: float) -> dict:
@@ -143,7 +162,8 @@ def analyse_or_refusal(compile_fn, hbm: float) -> dict:
   check at compile time) what it needs."""
   start = time.perf_counter()
   try:
-    compiled = compile_fn()
+    with uncached():
+      compiled = compile_fn()
   except jax.errors.JaxRuntimeError as e:
     if "RESOURCE_EXHAUSTED" not in str(e):
       raise
@@ -194,7 +214,7 @@ def _registrar_child(report, cfg, topology_name: str, views: int) -> None:
   points = cfg.data.pipeline.point_budget
   bucket = next((b for b in POINT_BUCKETS if b >= points), POINT_BUCKETS[-1])
   one = NamedSharding(jax.sharding.Mesh(np.array(devices[:1]), ("one",)), P())
-  params = jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
+  params = drs_vpt.abstract_params(config)
   builder = ScanBuilder(config.num_point_tokens, config.token_order, cfg.data.grid_size,
                         caps=worst_case_caps(bucket))
   image_hw = tuple(cfg.data.pipeline.image_hw)

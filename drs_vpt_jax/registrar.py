@@ -128,7 +128,7 @@ class Registrar:
     try:
       step, cfg = ckpt.read_config(step)
       config = drs_vpt.preset(cfg["model"]["preset"], cfg["model"]["overrides"])
-      params = ckpt.restore_params(step, _abstract_params(config))
+      params = ckpt.restore_params(step, drs_vpt.abstract_params(config))
     finally:
       ckpt.close()
     long_side = max(cfg["data"]["pipeline"]["image_hw"])
@@ -227,10 +227,6 @@ class Registrar:
   @property
   def num_programs(self) -> int:
     return len(self.programs)
-
-
-def _abstract_params(config: drs_vpt.DRSVPTConfig) -> Any:
-  return jax.eval_shape(lambda: drs_vpt.init_params(config, jax.random.key(0)))["params"]
 
 
 def forward_fn(model: drs_vpt.DRSVPT):

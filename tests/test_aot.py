@@ -47,6 +47,7 @@ def low_effort():
   jax.config.update("jax_exec_time_optimization_effort", before)
 
 
+@pytest.mark.filterwarnings("error:Error reading persistent compilation cache")  # aot.uncached
 def test_tiny_train_step_compiles_for_v5e_with_fsdp_and_fits(low_effort):
   from drs_vpt_jax import aot
   from drs_vpt_jax.optim import param_path

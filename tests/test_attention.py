@@ -60,18 +60,19 @@ def _custom_calls(compiled) -> int:
 
 
 @needs_libtpu
+@pytest.mark.filterwarnings("error:Error reading persistent compilation cache")  # aot.uncached
 def test_auto_compiles_the_tpu_kernel_for_a_tpu_mesh_and_xla_on_cpu():
   """On a v5e 2x2 mesh compiled from this CPU host: the kernel in shard_map over the batch,
   also inside a vmap over the sharded batch (Sonata's layout); none in the CPU program."""
-  from jax.experimental import topologies
-  devices = topologies.get_topology_desc(platform="tpu", topology_name="v5e:2x2").devices
+  from drs_vpt_jax import aot
+  devices = aot.topology("v5e:2x2")[0]
   mesh = jax.sharding.Mesh(np.asarray(devices).reshape(2, 2), ("data", "fsdp"))
   batch = NamedSharding(mesh, P(("data", "fsdp")))
   spec = lambda shape, dtype=jnp.bfloat16: jax.ShapeDtypeStruct(shape, dtype, sharding=batch)
   flat = lambda q, k, v, m: dot_product_attention(q, k, v, m)
   per_cloud = jax.vmap(lambda q, k, v, m: dot_product_attention(q, k, v, m, batch_sharded=False),
                        spmd_axis_name=("data", "fsdp"))
-  with jax.set_mesh(mesh):
+  with jax.set_mesh(mesh), aot.uncached():
     for fn, shape in ((flat, (8, 200, 2, 64)), (per_cloud, (4, 3, 128, 2, 16))):
       args = [spec(shape)] * 3 + [spec(shape[:-2], jnp.bool_)]
       assert _custom_calls(jax.jit(fn).lower(*args).compile()) >= 1

@@ -116,8 +116,8 @@ def test_missing_unexpected_and_misshaped_tensors_are_named(converted):
 
 def test_combine_reports_provenance(converted):
   params = converted[2]
-  fresh = jax.eval_shape(lambda: drs_vpt.init_params(drs_vpt.preset("full"), jax.random.key(0)))
-  merged, source = combine.combine(fresh["params"], mapanything=params)
+  fresh = drs_vpt.abstract_params(drs_vpt.preset("full"))  # the fixture's, cached
+  merged, source = combine.combine(fresh, mapanything=params)
   totals = combine.summarize(merged, source)
   assert totals["mapanything"] == 500_050_174
   assert totals["mapanything (copies)"] == 787_200 + 2_048 + 5_531_911

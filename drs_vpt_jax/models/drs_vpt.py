@@ -15,6 +15,7 @@ alignment projects their scan-frame coordinates `coord_0` with view 0's intrinsi
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -191,9 +192,17 @@ def init_params(config: DRSVPTConfig, rng: Array) -> dict:
   return init.lower(rng).compile({"xla_backend_optimization_level": 0})(rng)
 
 
+@functools.cache
+def abstract_params(config: DRSVPTConfig) -> dict:
+  """The params' tree of jax.ShapeDtypeStruct, nothing allocated. Cached per config: tracing
+  the model's init is seconds (tiny preset) to 13 s (full) on a CPU, and the converters, the
+  checkpoint restores and the ahead-of-time compiles of one process ask for the same tree."""
+  return jax.eval_shape(lambda: init_params(config, jax.random.key(0)))["params"]
+
+
 def param_shapes(config: DRSVPTConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
   """{path: shape} of every param, without allocating any."""
-  return flat_shapes(jax.eval_shape(lambda: init_params(config, jax.random.key(0)))["params"])
+  return flat_shapes(abstract_params(config))
 
 
 def gather_rows(x: Array, index: Array) -> Array:

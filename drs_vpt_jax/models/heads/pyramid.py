@@ -21,7 +21,6 @@ from typing import Sequence
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
 from drs_vpt_jax.models.heads.dpt import conv
 from drs_vpt_jax.models.heads.resample import resize_align_corners
