@@ -3,7 +3,7 @@ prints JSON.
 
   python benchmarks/classical_kitti.py [--folder kitti_object ... | --source S --root DIR
       [--option key=value] [--frames 0:50:5] | --synthetic N [--first-seed 1]] [--mode both]
-      [--trials 10] [--seed 0] [--min-frames 3]
+      [--trials 10] [--seed 0] [--min-frames 3] [--set FIELD=VALUE ...]
 
 Frames: the KITTI object folders `--folder` of ../shared/realdata (repeat it to pool several,
 e.g. all the real frames here: --folder kitti_object --folder kitti_object_more); or the items
@@ -84,12 +84,12 @@ def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
   return out
 
 
-def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int) -> dict:
+def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, config) -> dict:
   """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
   from drs_vpt_jax.align import calibrate, classical_check
   inputs = [calibrate.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
-  result = calibrate.calibrate(inputs)
+  result = calibrate.calibrate(inputs, config)
   seconds = time.perf_counter() - start
   verdict = classical_check.check(result, inputs,
                                   rules=classical_check.CheckConfig(min_frames=min_frames))
@@ -107,21 +107,22 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int) -> 
           "seconds": None if first is seconds else seconds}
 
 
-def run(frames: list[tuple], modes: list[str], trials: int, seed: int, min_frames: int) -> dict:
+def run(frames: list[tuple], modes: list[str], trials: int, seed: int, min_frames: int,
+        config) -> dict:
   from drs_vpt_jax.align import classical
-  out, timer = {"config": repr(classical.ClassicalConfig())}, {}
+  out, timer = {"config": repr(config)}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], classical.perturbation(rng), timer, min_frames)
+      rows += [_trial([frame], classical.perturbation(rng), timer, min_frames, config)
                for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, classical.perturbation(rng), timer, min_frames)
+    rows = [_trial(frames, classical.perturbation(rng), timer, min_frames, config)
             for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
@@ -157,6 +158,24 @@ def _accepted_worse(rows: list[dict]) -> float:
   return float(np.mean(worse)) if worse else 0.0
 
 
+def classical_config(settings: list[str], parser: argparse.ArgumentParser):
+  """The default ClassicalConfig with FIELD=VALUE settings (Python literals)."""
+  import ast
+  import dataclasses
+  from drs_vpt_jax.align import classical
+  fields = {f.name for f in dataclasses.fields(classical.ClassicalConfig)}
+  changes = {}
+  for item in settings:
+    name, _, value = item.partition("=")
+    if name not in fields:
+      parser.error(f"--set {item}: no ClassicalConfig field {name!r}")
+    try:
+      changes[name] = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      parser.error(f"--set {item}: the value is not a Python literal")
+  return dataclasses.replace(classical.ClassicalConfig(), **changes)
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--folder", action="append", default=[],
@@ -175,7 +194,10 @@ def main():
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--min-frames", type=int, default=3,
                       help="the self-check's min_frames (1: single frames judged on their own)")
+  parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                      help="a ClassicalConfig field, e.g. --set orientation_weight=0.5")
   args = parser.parse_args()
+  config = classical_config(args.set, parser)
   if sum(map(bool, (args.synthetic, args.source, args.folder))) > 1:
     parser.error("give one of --folder, --source or --synthetic")
   if args.root and not args.source:
@@ -187,7 +209,7 @@ def main():
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}
   modes = ["single", "multi"] if args.mode == "both" else [args.mode]
-  out.update(run(frames, modes, args.trials, args.seed, args.min_frames))
+  out.update(run(frames, modes, args.trials, args.seed, args.min_frames, config))
   print(json.dumps(out, indent=1))
 
 

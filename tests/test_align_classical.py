@@ -107,6 +107,44 @@ def test_depth_discontinuity_marks_the_near_side_of_a_jump_only():
   assert np.all(jump[inner] < 0.05) and np.all(jump[~box] < 0.05)
 
 
+def test_oriented_chamfer_reads_an_edge_along_the_contour_as_the_chamfer_map_does():
+  """A box 10 m before a wall, seen straight on, and an image of its outline: the contour
+  normals of the box's sides are horizontal, of its top and bottom vertical; on the oriented
+  map a point reads its own target on an edge of its contour's direction (residual 0, as on
+  the chamfer map) and is pushed off an edge across it (residual norm 2 x the weight)."""
+  az, el = np.arange(-20, 20.01, 0.2), np.arange(-8, 8.01, 0.4)
+  rays, _ = _ray_grid(az, el)
+  box = (np.abs(np.rad2deg(np.arctan2(rays[:, 0], rays[:, 2]))) < 5.05) & (np.abs(
+      np.rad2deg(np.arcsin(-rays[:, 1]))) < 4.05)
+  points = rays * (np.where(box, 10.0, 20.0) / rays[:, 2])[:, None]
+  K = np.array([[400.0, 0, 240], [0, 400, 120], [0, 0, 1]])
+  config = classical.ClassicalConfig(orientation_weight=0.5)
+  P, _, normal, _ = classical.edge_points(points, np.eye(4), K, (240, 480), config)
+  uv = classical._pixels(P, np.eye(4), K)
+  side = np.abs(uv[:, 0] - 240) > 30  # left and right sides (x = +-35 px), away from corners
+  top = np.abs(uv[:, 1] - 120) > 25  # top and bottom (y = +-28 px)
+  assert side.sum() > 20 and top.sum() > 20  # within 25 deg: the grid's diagonals do not tilt it
+  assert np.all(np.abs(normal[side & ~top, 0]) > 0.9) and np.all(np.abs(normal[top & ~side, 1]) > 0.9)
+  lone = np.concatenate([points, [[30.0, 0.0, 5.0]]])  # a point with no neighbouring ray
+  assert np.all(classical.depth_discontinuity(lone)[2][-1] == 0)
+  target = calibrate.point_targets(normal, config)
+  assert target.shape == (len(P), 3) and np.all(target[:, 0] == 0)
+
+  image = np.full((64, 96, 3), 40, np.uint8)
+  image[:, 48:] = 200  # a vertical edge: its gradient is horizontal
+  one = dict(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,), tau=(4.0,),
+             dt_smoothing=0.0, stages=((0, "rot"),))
+  (f,), _, _ = classical.image_feature_maps(image, dataclasses.replace(config, **one))
+  assert f.shape == (64, 96, 3)
+  c = int(np.argmin(f[32, :, 0]))
+  along, across = calibrate.point_targets(np.array([[1.0, 0.0], [0.0, 1.0]]), config)
+  scale = 1 / np.sqrt(1 + 0.5 ** 2)  # config.channel_scale
+  assert np.linalg.norm(along - f[32, c]) < 1e-6  # on its edge: 0, as on the chamfer map
+  assert np.linalg.norm(across - f[32, c]) == pytest.approx(scale)  # 2 x 0.5 x scale
+  np.testing.assert_allclose(f[32, 2], [scale, 0, 0], atol=1e-6)  # beyond tau
+  assert np.linalg.norm(along - f[32, 2]) == pytest.approx(1.0)  # far: as on the chamfer map
+
+
 def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
   rays, _ = _ray_grid(np.arange(-40, 40.01, 0.2), np.arange(-24, -1.9, 0.4))
   points = rays * (1.7 / -rays[:, 1:2])  # flat ground 1.7 m below the sensor (y down)

@@ -44,10 +44,11 @@ class Frame(NamedTuple):
 
 class FrameEdges(NamedTuple):
   """What the solve sees of one frame (`classical.image_feature_maps`, `classical.edge_points`)."""
-  image_features: list[np.ndarray]  # per level [h, w, 1] chamfer map F_I (common canvas)
+  image_features: list[np.ndarray]  # per level [h, w, D] F_I (common canvas)
   pixel_weights: list[np.ndarray]  # per level [h, w], 0 off the image
   points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
   point_weights: np.ndarray  # [M]
+  point_features: np.ndarray  # [M, D] their targets on F_I (`point_targets`)
   discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
 
 
@@ -82,22 +83,36 @@ def _checked(frame: Frame, index: int | None) -> Frame:
 def frame_edges(frame: Frame, canvas: tuple[int, int], config: ClassicalConfig) -> FrameEdges:
   """The chamfer maps (on `canvas`) and the depth-edge points of one checked frame."""
   feats, pix_w, _ = classical.image_feature_maps(frame.image, config, canvas)
-  sel, w, jump = classical.edge_points(frame.points, frame.T_init, frame.K,
-                                       frame.image.shape[:2], config)
-  return FrameEdges(feats, pix_w, sel, w, jump)
+  sel, w, normal, jump = classical.edge_points(frame.points, frame.T_init, frame.K,
+                                               frame.image.shape[:2], config)
+  return FrameEdges(feats, pix_w, sel, w, point_targets(normal, config), jump)
+
+
+def point_targets(normal: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+  """[M, D] what each edge point should read on F_I: 0 on the chamfer map (an edge), and with
+  `orientation_weight` its contour normal phi doubled, (cos 2 phi, sin 2 phi) x the weight
+  (all x `channel_scale`)."""
+  zero = np.zeros((len(normal), 1), np.float32)
+  if config.orientation_weight <= 0:
+    return zero
+  phi = 2.0 * np.arctan2(normal[:, 1], normal[:, 0])
+  oriented = config.orientation_weight * np.stack([np.cos(phi), np.sin(phi)], -1)
+  return (config.channel_scale * np.concatenate([zero, oriented], -1)).astype(np.float32)
 
 
 def frame_costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
                 config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
   """Per frame, the summed robust cost of the weighted edge points and their summed weight
   ([F] each), T [F, 4, 4], level [F, ...], K [F, 3, 3] of the level; points out of view count
-  as residual 1."""
-  def sums(T, P, f, w, K):
+  as if far from any edge (F_I = (1, 0, 0) x `channel_scale`: cost robust(1))."""
+  def sums(T, P, target, f, w, K):
     uv, valid = geo.project(geo.transform(T, P), K, f.shape[:2], config.border)
-    r = jnp.where(valid, geo.bilinear_sample(f, uv)[0][:, 0], 1.0)
-    return jnp.sum(w * config.robust(r * r)[0]), jnp.sum(w)
+    far = jnp.zeros(f.shape[-1]).at[0].set(config.channel_scale)
+    r = target - jnp.where(valid[:, None], geo.bilinear_sample(f, uv)[0], far)
+    return jnp.sum(w * config.robust(jnp.sum(r * r, -1))[0]), jnp.sum(w)
 
-  return jax.vmap(sums)(T, points, level.image_features, level.point_weights, K)
+  return jax.vmap(sums)(T, points, level.point_features, level.image_features,
+                        level.point_weights, K)
 
 
 def pooled(cost: jax.Array, weight: jax.Array) -> jax.Array:
@@ -142,11 +157,13 @@ def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
   most = max([len(e.points) for e in edges] + [1])
   n = min(config.max_points, max(64, 1 << (most - 1).bit_length()))
   P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
+  targets = np.zeros((len(edges), n, edges[0].point_features.shape[1]), np.float32)
   P[..., 2] = 1.0
   for f, e in enumerate(edges):
-    P[f, :len(e.points)], w[f, :len(e.points)] = e.points, e.point_weights
-  zeros = jnp.zeros((len(edges), n, 1), jnp.float32)
-  levels = [PyramidLevel(zeros, jnp.asarray(w), jnp.asarray(np.stack([e.image_features[i]
+    m = len(e.points)
+    P[f, :m], w[f, :m], targets[f, :m] = e.points, e.point_weights, e.point_features
+  targets = jnp.asarray(targets)
+  levels = [PyramidLevel(targets, jnp.asarray(w), jnp.asarray(np.stack([e.image_features[i]
                                                                       for e in edges])),
                          jnp.asarray(np.stack([e.pixel_weights[i] for e in edges])))
             for i in range(len(config.level_scales))]

@@ -74,6 +74,12 @@ class ClassicalConfig:
   surround_inhibition: float = 0.0
   surround_ratio: float = 5.0
   dt_smoothing: float = 0.7  # Gaussian smoothing of the chamfer map, level px
+  # Oriented chamfer (`orientation_map`): an edge point is drawn only to image edges whose
+  # gradient runs along its contour's normal; this weight x (cos 2 phi, sin 2 phi) are two more
+  # channels of the point's target (0: off, one channel). Every channel is scaled by
+  # `channel_scale`, so that a point on an edge along its contour or far from any edge costs
+  # what it costs on the chamfer map alone (the self-check's thresholds keep their meaning).
+  orientation_weight: float = 0.0
   # (level index, free parameters) in order; see FREE. t_z is held: a few frames barely
   # observe it (rigs of RIG_FRAMES frames or more solve it: `rig_search`).
   stages: tuple[tuple[int, str], ...] = ((0, "rot"), (0, "rot+xy"), (1, "rot+xy"))
@@ -122,6 +128,11 @@ class ClassicalConfig:
     (benchmarks/RESULTS.md, "Classical mode, shifted starts")."""
     return dataclasses.replace(self, stages=tuple((level, "all") for level, _ in self.stages),
                                start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1))
+
+  @property
+  def channel_scale(self) -> float:
+    """1 / sqrt(1 + orientation_weight^2): the factor of every channel of F_I and targets."""
+    return float(1.0 / np.sqrt(1.0 + self.orientation_weight ** 2))
 
   def align_config(self) -> AlignConfig:
     return AlignConfig(num_iters=self.num_iters, robust=self.robust, border=self.border,
@@ -230,6 +241,23 @@ def chamfer_map(edges: np.ndarray, tau: float, smoothing: float) -> np.ndarray:
   return (ndimage.gaussian_filter(f, smoothing) if smoothing > 0 else f).astype(np.float32)
 
 
+def orientation_map(edges: np.ndarray, theta: np.ndarray, tau: float, smoothing: float
+                    ) -> np.ndarray:
+  """[h, w, 2]: (1 - min(DT / tau, 1)) (cos 2 theta_e, sin 2 theta_e), theta_e the gradient
+  direction (rad) of the nearest edge pixel, smoothed as the chamfer map. An edge point whose
+  contour normal is phi, target (cos 2 phi, sin 2 phi), then has residual norm DT / tau near an
+  edge along its contour (as on the chamfer map), 1 far from edges and up to 2 on one across it
+  (angles doubled: an edge has no sign)."""
+  if not edges.any():
+    return np.zeros(edges.shape + (2,), np.float32)
+  dt, (iy, ix) = ndimage.distance_transform_edt(~edges, return_indices=True)
+  near, doubled = 1.0 - np.minimum(dt / tau, 1.0), 2.0 * theta[iy, ix]
+  channels = [near * np.cos(doubled), near * np.sin(doubled)]
+  if smoothing > 0:
+    channels = [ndimage.gaussian_filter(c, smoothing) for c in channels]
+  return np.stack(channels, -1).astype(np.float32)
+
+
 def canvas_hw(image_hw: tuple[int, int], multiple: int) -> tuple[int, int]:
   return tuple(-(-s // multiple) * multiple for s in image_hw)
 
@@ -242,7 +270,8 @@ def _downsample(x: np.ndarray, factor: int) -> np.ndarray:
 def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalConfig(),
                        canvas: tuple[int, int] | None = None
                        ) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
-  """Per level: F_I [h, w, 1] and pixel weights [h, w] (0 off the image); the canvas (H', W').
+  """Per level: F_I [h, w, D] (the chamfer map, then with `orientation_weight` the weighted
+  `orientation_map`: D = 1 or 3) and pixel weights [h, w] (0 off the image); the canvas (H', W').
 
   The image is edge-padded to `canvas` (default: its size rounded up to `canvas_multiple`;
   frames of one calibration share the largest), so every level is an exact integer
@@ -263,8 +292,12 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
       raise ValueError(f"level scale {scale} must be 1/n with n dividing the canvas {ch}x{cw}")
     g, valid = _downsample(gray, factor), _downsample(inside, factor) > 0.999
     edges = edge_map(g, valid, sigma, frac, config.surround_inhibition, config.surround_ratio)
-    f = chamfer_map(edges, tau, config.dt_smoothing)
-    feats.append(f[..., None])
+    f = chamfer_map(edges, tau, config.dt_smoothing)[..., None]
+    if config.orientation_weight > 0:
+      gx, gy = _gradients(g, sigma)
+      oriented = orientation_map(edges, np.arctan2(gy, gx), tau, config.dt_smoothing)
+      f = config.channel_scale * np.concatenate([f, config.orientation_weight * oriented], -1)
+    feats.append(f)
     weights.append(valid.astype(np.float32))
   return feats, weights, (ch, cw)
 
@@ -273,9 +306,11 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
 
 
 def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: float = 1.0,
-                        max_ramp: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+                        max_ramp: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none;
-  that neighbour's index [N], the point's own where none).
+  that neighbour's index [N], the point's own where none; the direction [N, 3] (unit, across
+  the rays) in which the range rises (`_range_gradient`): at a contour, its normal toward the
+  background, which one neighbour of a ring-sampled scan gives only to 45 degrees).
 
   Rays are unit directions from the scan origin and neighbours their k nearest within
   `max_angle_deg`. A jump to neighbour j counts only if j is adjacent (no nearer neighbour
@@ -293,9 +328,9 @@ def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: 
   idx = np.asarray(idx).reshape(n, k)[:, 1:]  # drop the point itself
   missing = idx == n
   idx = np.where(missing, np.arange(n)[:, None], idx)
-  offset = rays[idx] - rays[:, None]  # [N, k, 3]
-  dist = np.linalg.norm(offset, axis=-1)
-  offset /= np.maximum(dist, 1e-12)[..., None]
+  raw = np.where(missing[..., None], 0.0, rays[idx] - rays[:, None])  # [N, k, 3]
+  dist = np.linalg.norm(raw, axis=-1)
+  offset = raw / np.maximum(dist, 1e-12)[..., None]
   cos = np.einsum("nid,njd->nij", offset, offset)
   cos = np.where(missing[:, None, :] | missing[:, :, None], 1.0, cos)
   opposite = np.argmin(cos, -1)  # [N, k]
@@ -309,13 +344,28 @@ def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: 
   counted = np.where(ok, jump, 0.0)
   best = np.argmax(counted, 1)
   across = np.where(counted.max(1) > 0, idx[np.arange(n), best], np.arange(n))
-  return np.maximum(counted.max(1), 0.0), across
+  return np.maximum(counted.max(1), 0.0), across, _range_gradient(rays, raw, np.maximum(jump, 0.0))
+
+
+def _range_gradient(rays: np.ndarray, raw: np.ndarray, rise: np.ndarray) -> np.ndarray:
+  """Unit direction [N, 3] across each ray in which the range rises: the least-squares g of
+  raw_k . g = rise_k over the neighbours (offsets raw [N, k, 3], 0 where none; rises [N, k]
+  >= 0), the ray's own direction held at 0 and a ridge of 1e-3 x the offsets' mean square
+  (0 where no neighbour or all on one line observes a direction). The normal equations weigh
+  the neighbours by how they surround the point, so a lopsided neighbourhood (one of two
+  equidistant diagonals of a scan's grid) does not tilt it, as a mean of directions would."""
+  scale = np.mean(np.sum(raw * raw, -1), 1)[:, None, None] + 1e-12  # [N, 1, 1]
+  A = np.einsum("nki,nkj->nij", raw, raw) + scale * (rays[:, :, None] * rays[:, None, :]
+                                                     + 1e-3 * np.eye(3))
+  g = np.linalg.solve(A, np.einsum("nki,nk->ni", raw, rise)[..., None])[..., 0]
+  return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
 
 def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
                 config: ClassicalConfig = ClassicalConfig()
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """(edge points [M, 3], weights [M] in (0, 1], jump [N] of all points), M <= max_points.
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """(edge points [M, 3], weights [M] in (0, 1], contour normals [M, 2] (unit, image plane at
+  T_init: toward the background ray), jump [N] of all points), M <= max_points.
 
   Discontinuities are computed among the points seen from T_init (plus a margin) only. The
   contour lies between a foreground point and the background ray next to it (a LiDAR samples
@@ -327,18 +377,28 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
   near, far = config.range_limits
   seen = np.flatnonzero(in_view(points, T_init, K, image_hw, config.view_margin)
                         & (rng > near) & (rng < far))
-  jump, across = np.zeros(len(points)), np.arange(len(points))
+  jump, across, toward = np.zeros(len(points)), np.arange(len(points)), np.zeros((len(points), 3))
   if len(seen) > 1:
-    jump[seen], nb = depth_discontinuity(points[seen], config.neighbours,
-                                         config.max_neighbour_deg, config.max_ramp)
+    jump[seen], nb, toward[seen] = depth_discontinuity(points[seen], config.neighbours,
+                                                       config.max_neighbour_deg, config.max_ramp)
     across[seen] = seen[nb]
   edge = (jump > config.min_jump) & (jump > config.min_rel_jump * rng)
   weight = np.where(edge, np.sqrt(np.minimum(jump, config.jump_cap) / config.jump_cap), 0.0)
   order = np.argsort(-weight, kind="stable")[:min(config.max_points, int(edge.sum()))]
   rays = points / np.maximum(rng, 1e-9)[:, None]
-  toward = rays[order] + config.contour_shift * (rays[across[order]] - rays[order])
-  at_contour = toward / np.linalg.norm(toward, axis=1, keepdims=True) * rng[order, None]
-  return at_contour, weight[order], jump
+  shifted = rays[order] + config.contour_shift * (rays[across[order]] - rays[order])
+  at_contour = shifted / np.linalg.norm(shifted, axis=1, keepdims=True) * rng[order, None]
+  step = (rays[order] + 1e-3 * toward[order]) * rng[order, None]  # 0.06 deg toward the background
+  normal = _pixels(step, T_init, K) - _pixels(points[order], T_init, K)
+  normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+  return at_contour, weight[order], normal, jump
+
+
+def _pixels(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
+  """Pixel coordinates [N, 2] of scan points [N, 3] (in front of the camera) at T_cam_scan."""
+  cam = points @ T[:3, :3].T + T[:3, 3]
+  uvw = cam @ K.T
+  return uvw[:, :2] / np.maximum(uvw[:, 2:], 1e-9)
 
 
 # ---------------------------------------------------------------------------------- solver
