@@ -229,9 +229,10 @@ def run_classical(frames: list, rules: classical_check.CheckConfig) -> tuple[lis
              for k, (f, e) in enumerate(zip(frames, c.edges))]
   f, e = frames[shown], c.edges[shown]
   h, w = f.image.shape[:2]
-  maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1]]
-          for m in e.image_features]
-  targets = [e.point_features for _ in maps]  # the same at every level
+  maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1], :1]
+          for m in e.image_features]  # the chamfer maps
+  # An edge point's target value on the chamfer map is 0 (on an edge).
+  targets = [np.zeros((len(e.points), 1), np.float32) for _ in maps]
   confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
       "edge map (full resolution)": classical.edge_strength(classical.grayscale(f.image), 1.0)}
   results[shown] = results[shown]._replace(image_features=maps, point_features=targets,

@@ -37,7 +37,7 @@ def test_chamfer_map_is_zero_on_a_step_edge_and_grows_linearly_to_one():
   config = classical.ClassicalConfig(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,),
                                      tau=(4.0,), dt_smoothing=0.0, stages=((0, "rot"),))
   (f,), (w,), canvas = classical.image_feature_maps(image, config)
-  assert canvas == (64, 96) and f.shape == (64, 96, 1) and np.all(w == 1)
+  assert canvas == (64, 96) and f.shape == (64, 96, 3) and np.all(w == 1)  # + orientation
   row = f[32, :, 0]
   c = int(np.argmin(row))  # the thinned edge: one of the two columns of the step
   assert c in (47, 48) and row[c] == 0
@@ -134,8 +134,10 @@ def test_oriented_chamfer_reads_an_edge_along_the_contour_as_the_chamfer_map_doe
   image[:, 48:] = 200  # a vertical edge: its gradient is horizontal
   one = dict(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,), tau=(4.0,),
              dt_smoothing=0.0, stages=((0, "rot"),))
-  (f,), _, _ = classical.image_feature_maps(image, dataclasses.replace(config, **one))
+  (maps,), _, _ = classical.image_feature_maps(image, dataclasses.replace(config, **one))
+  f = classical.weighted(maps, config)
   assert f.shape == (64, 96, 3)
+  assert classical.weighted(maps, config.rig_search()).shape == (64, 96, 1)  # the chamfer map
   c = int(np.argmin(f[32, :, 0]))
   along, across = calibrate.point_targets(np.array([[1.0, 0.0], [0.0, 1.0]]), config)
   scale = 1 / np.sqrt(1 + 0.5 ** 2)  # config.channel_scale
@@ -295,5 +297,7 @@ def test_rig_search_frees_all_six_and_adds_shifted_starts():
   assert [level for level, _ in rig.stages] == [level for level, _ in config.stages]
   assert {free for _, free in rig.stages} == {"all"} and classical.FREE["all"] == (1,) * 6
   assert len(classical.start_poses(config)) == 75 and len(classical.start_poses(rig)) == 243
+  assert config.orientation_weight > 0 and rig.orientation_weight == 0  # the plain chamfer map
   assert dataclasses.replace(rig, stages=config.stages, start_steps=config.start_steps,
-                             start_shift_steps=config.start_shift_steps) == config
+                             start_shift_steps=config.start_shift_steps,
+                             orientation_weight=config.orientation_weight) == config

@@ -44,11 +44,11 @@ class Frame(NamedTuple):
 
 class FrameEdges(NamedTuple):
   """What the solve sees of one frame (`classical.image_feature_maps`, `classical.edge_points`)."""
-  image_features: list[np.ndarray]  # per level [h, w, D] F_I (common canvas)
+  image_features: list[np.ndarray]  # per level [h, w, C] maps (`classical.image_feature_maps`)
   pixel_weights: list[np.ndarray]  # per level [h, w], 0 off the image
   points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
   point_weights: np.ndarray  # [M]
-  point_features: np.ndarray  # [M, D] their targets on F_I (`point_targets`)
+  normals: np.ndarray  # [M, 2] their contours' normals in the image at T_init
   discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
 
 
@@ -81,11 +81,12 @@ def _checked(frame: Frame, index: int | None) -> Frame:
 
 
 def frame_edges(frame: Frame, canvas: tuple[int, int], config: ClassicalConfig) -> FrameEdges:
-  """The chamfer maps (on `canvas`) and the depth-edge points of one checked frame."""
+  """The image maps (on `canvas`) and the depth-edge points of one checked frame; `stacked`
+  weighs them by the config of the solve (the rig search's differs from the frames')."""
   feats, pix_w, _ = classical.image_feature_maps(frame.image, config, canvas)
   sel, w, normal, jump = classical.edge_points(frame.points, frame.T_init, frame.K,
                                                frame.image.shape[:2], config)
-  return FrameEdges(feats, pix_w, sel, w, point_targets(normal, config), jump)
+  return FrameEdges(feats, pix_w, sel, w, normal, jump)
 
 
 def point_targets(normal: np.ndarray, config: ClassicalConfig) -> np.ndarray:
@@ -157,14 +158,16 @@ def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
   most = max([len(e.points) for e in edges] + [1])
   n = min(config.max_points, max(64, 1 << (most - 1).bit_length()))
   P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
-  targets = np.zeros((len(edges), n, edges[0].point_features.shape[1]), np.float32)
+  targets = np.zeros((len(edges), n, 1 if config.orientation_weight <= 0 else 3), np.float32)
   P[..., 2] = 1.0
   for f, e in enumerate(edges):
     m = len(e.points)
-    P[f, :m], w[f, :m], targets[f, :m] = e.points, e.point_weights, e.point_features
+    P[f, :m], w[f, :m] = e.points, e.point_weights
+    targets[f, :m] = point_targets(e.normals, config)
   targets = jnp.asarray(targets)
-  levels = [PyramidLevel(targets, jnp.asarray(w), jnp.asarray(np.stack([e.image_features[i]
-                                                                      for e in edges])),
+  levels = [PyramidLevel(targets, jnp.asarray(w),
+                         jnp.asarray(np.stack([classical.weighted(e.image_features[i], config)
+                                               for e in edges])),
                          jnp.asarray(np.stack([e.pixel_weights[i] for e in edges])))
             for i in range(len(config.level_scales))]
   return P, levels

@@ -9,7 +9,11 @@ depth discontinuities (occluding contours) should project onto image edges.
     suppression, off by default). The one-channel map is a truncated, lightly smoothed
     chamfer distance F_I = min(DT / tau, 1), DT the Euclidean distance (level pixels) to the
     nearest edge: linear near an edge, so a Gauss-Newton step moves a point by its distance,
-    and flat beyond tau, so far clutter exerts no pull.
+    and flat beyond tau, so far clutter exerts no pull. Oriented (`orientation_weight`, on
+    for fewer than RIG_FRAMES frames): two more channels, the doubled gradient direction of
+    the nearest edge weighted by its nearness, so an edge point is drawn only to edges along
+    its own contour (Shotton et al., "Multiscale categorical object recognition using contour
+    fragments", PAMI 2008; Liu et al., "Fast directional chamfer matching", CVPR 2010).
   scan: for each point, the range jump to its k nearest viewing rays from the scan origin
     (k-NN on unit directions, so any unordered cloud works, not only ring-ordered sweeps), in
     the spirit of Levinson & Thrun (RSS 2013). A jump counts when the point is in front of an
@@ -17,10 +21,12 @@ depth discontinuities (occluding contours) should project onto image edges.
     `min_rel_jump` of its range, and the neighbour on the opposite side is not nearer by a
     comparable amount: occluding contours (one point wide) and thin poles pass, surfaces seen
     at grazing angles such as distant ground do not. Weight sqrt(min(jump, cap) / cap); only
-    points seen from T_init (plus a margin), the `max_points` strongest.
+    points seen from T_init (plus a margin), the `max_points` strongest; each with its
+    contour's normal in the image (the range gradient across the rays, projected at T_init).
 
-Residual per edge point: r = 0 - F_I(pi(K T P)) (one channel, so `normalize_features` is off:
-normalising a single channel would make it constant). The objective has a narrow basin (about
+Residual per edge point: r = target - F_I(pi(K T P)), the target 0 on the chamfer channel and
+the point's doubled normal on the orientation channels (`normalize_features` is off: the
+channels are distances and directions, not descriptors). The objective has a narrow basin (about
 half a degree) and rotation and translation trade off along a valley, so the search is
   - multi-start: a grid of rotations (`start_steps` x `start_spacing_deg`) crossed with a grid
     of shifts (`start_shift_steps` x `start_shift_m`) about T_init, all refined in one batched
@@ -32,9 +38,9 @@ The solve, over one frame or many frames of a rig, is `align.calibrate`; whether
 can be trusted, `align.classical_check`.
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
 frame constrains translation weakly, so expect little translation gain: on the shared KITTI
-frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 77-87 % of 1-2 deg /
-10-20 cm perturbations, to 0.33-0.45 deg at the median, three frames' together in 95-100 %, to
-0.36-0.44 deg, while the median translation error stays about where it was. Rigs of
+frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 93-98 % of 1-2 deg /
+10-20 cm perturbations (77-87 % on the plain chamfer map), to 0.45-0.60 deg at the median,
+six frames' together in 100 %, while the median translation error stays about where it was. Rigs of
 RIG_FRAMES frames or more (`rig_search`): rendered streets' rotation in 100 %, to 0.025-0.05
 deg, and their translation to 3-8 mm.
 
@@ -79,7 +85,10 @@ class ClassicalConfig:
   # channels of the point's target (0: off, one channel). Every channel is scaled by
   # `channel_scale`, so that a point on an edge along its contour or far from any edge costs
   # what it costs on the chamfer map alone (the self-check's thresholds keep their meaning).
-  orientation_weight: float = 0.0
+  # 1 (chosen on kitti_object among 0.5-2): single KITTI frames improved rotation in 93-98 %
+  # of trials instead of 77-87 %, the worst result 1.36-2.20 deg instead of 2.55-3.27
+  # (benchmarks/RESULTS.md, "Oriented chamfer"). Rigs (`rig_search`) turn it off.
+  orientation_weight: float = 1.0
   # (level index, free parameters) in order; see FREE. t_z is held: a few frames barely
   # observe it (rigs of RIG_FRAMES frames or more solve it: `rig_search`).
   stages: tuple[tuple[int, str], ...] = ((0, "rot"), (0, "rot+xy"), (1, "rot+xy"))
@@ -125,9 +134,13 @@ class ClassicalConfig:
     parameters free from the first stage, 9 start rotations x 27 start shifts: holding the
     translation while the rotation converges let the rotation absorb a 10-20 cm offset and
     stop 0.3-0.9 deg off on rendered rigs whose true pose had the lower cost
-    (benchmarks/RESULTS.md, "Classical mode, shifted starts")."""
+    (benchmarks/RESULTS.md, "Classical mode, shifted starts"). On the plain chamfer map
+    (`orientation_weight` 0): a rig's frames do not share the wrong minima the orientation
+    guards a few frames against, and the plain map is the more precise (13 rendered streets:
+    0.02 against 0.11 deg median)."""
     return dataclasses.replace(self, stages=tuple((level, "all") for level, _ in self.stages),
-                               start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1))
+                               start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1),
+                               orientation_weight=0.0)
 
   @property
   def channel_scale(self) -> float:
@@ -258,6 +271,17 @@ def orientation_map(edges: np.ndarray, theta: np.ndarray, tau: float, smoothing:
   return np.stack(channels, -1).astype(np.float32)
 
 
+def weighted(maps: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+  """F_I [..., D] of `image_feature_maps`' maps [..., C] under `config`: the chamfer map alone
+  (D = 1) where orientation_weight is 0, else (chamfer, weight x orientation) x channel_scale."""
+  if config.orientation_weight <= 0:
+    return maps[..., :1]
+  if maps.shape[-1] != 3:
+    raise ValueError("orientation_weight > 0 needs the maps computed with it (3 channels)")
+  return config.channel_scale * np.concatenate([maps[..., :1],
+                                                config.orientation_weight * maps[..., 1:]], -1)
+
+
 def canvas_hw(image_hw: tuple[int, int], multiple: int) -> tuple[int, int]:
   return tuple(-(-s // multiple) * multiple for s in image_hw)
 
@@ -270,8 +294,9 @@ def _downsample(x: np.ndarray, factor: int) -> np.ndarray:
 def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalConfig(),
                        canvas: tuple[int, int] | None = None
                        ) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
-  """Per level: F_I [h, w, D] (the chamfer map, then with `orientation_weight` the weighted
-  `orientation_map`: D = 1 or 3) and pixel weights [h, w] (0 off the image); the canvas (H', W').
+  """Per level: the maps [h, w, C] (the chamfer map, then with `orientation_weight` the
+  `orientation_map`: C = 1 or 3; `weighted` makes F_I of them) and pixel weights [h, w] (0 off
+  the image); the canvas (H', W').
 
   The image is edge-padded to `canvas` (default: its size rounded up to `canvas_multiple`;
   frames of one calibration share the largest), so every level is an exact integer
@@ -295,8 +320,8 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
     f = chamfer_map(edges, tau, config.dt_smoothing)[..., None]
     if config.orientation_weight > 0:
       gx, gy = _gradients(g, sigma)
-      oriented = orientation_map(edges, np.arctan2(gy, gx), tau, config.dt_smoothing)
-      f = config.channel_scale * np.concatenate([f, config.orientation_weight * oriented], -1)
+      f = np.concatenate([f, orientation_map(edges, np.arctan2(gy, gx), tau,
+                                             config.dt_smoothing)], -1)
     feats.append(f)
     weights.append(valid.astype(np.float32))
   return feats, weights, (ch, cw)

@@ -144,8 +144,10 @@ class _Problem(NamedTuple):
 def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | None = None
              ) -> _Problem:
   """The used frames' problem, or that of the used frames among `subset` (indices), under the
-  search the result ran (`result.config`)."""
-  config = result.config
+  search the result ran (`result.config`) on the plain chamfer map: the oriented channels
+  raise every cost by a floor of points whose contour matches no edge, which halved the falls
+  the thresholds were chosen for (5 % became 2-4 % on good three-frame KITTI results)."""
+  config = dataclasses.replace(result.config, orientation_weight=0.0)
   used = result.used if subset is None else np.isin(np.arange(len(frames)), subset) & result.used
   kept = np.flatnonzero(used)
   points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
@@ -249,15 +251,18 @@ def _subset_disagreement(frames: Sequence[Frame], result: Calibration, halves: l
   their corrections' difference.
 
   A half's own search can miss its minimum (its multi-start is no wider than the joint one's):
-  where the joint result costs that half less than the half's own result, the half's best
-  known pose is the joint one, and its disagreement is no evidence against it.
+  where the joint result costs that half less than the half's own result (both on the
+  check's cost, `_problem`), the half's best known pose is the joint one, and its disagreement
+  is no evidence against it.
   """
   D = []
   for half, problem in halves:  # by the joint's search, even for halves of 4
     own = calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
                           result.canvas, result.config)
-    joint_cost, _ = problem.cost(result.T_cam_scan)
-    D.append(result.correction if own.failed or joint_cost <= own.cost else own.correction)
+    T_own = result.T_cam_scan.copy()
+    T_own[half] = own.T_cam_scan
+    joint_cost, own_cost = (problem.cost(T)[0] for T in (result.T_cam_scan, T_own))
+    D.append(result.correction if own.failed or joint_cost <= own_cost else own.correction)
   delta = D[0] @ np.linalg.inv(D[1])
   return {"rot_deg": float(geodesic_deg(delta[:3, :3])),
           "trans_m": float(np.linalg.norm(delta[:3, 3]))}
