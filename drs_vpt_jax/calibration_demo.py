@@ -11,7 +11,8 @@ at the true extrinsic, the perturbed start and the result) and result.json (erro
 the errors. Needs nothing outside the repository. Exit 1 if the result is not better than the
 start in rotation (the demo is the classical mode's smoke test). The default seed is the only
 one of seeds 1-8 on which the classical mode improves rotation (benchmarks/RESULTS.md,
-"Calibration demo"): the others have too few depth edges in view or end worse.
+"Classical mode, the oriented chamfer"): the others have too few depth edges in view or end
+worse.
 """
 
 from __future__ import annotations
