@@ -22,7 +22,9 @@ better than its start:
     result's rotation at the start translation to the result itself; else the translation is
     kept at the start and only the rotation is refined (`unconstrained: translation`);
   - agreement of independent subsets: each frame alone votes whether the result is better
-    than the start (its own cost falls), and the votes must pass a one-sided sign test at
+    than the start (its own cost falls, on the map the search ran on: the oriented one below
+    a rig; the tests above use the plain chamfer map, `_problem`), and the votes must pass a
+    one-sided sign test at
     `sign_level` (all of 3 or 5 frames, 7 of 8, 10 of 13): a pull that only some frames feel
     (a shadow edge, a contour matched to the wrong image edge) is not a calibration, while
     one weak frame among many may rise by chance. On the rendered rigs
@@ -91,7 +93,7 @@ class Verdict(NamedTuple):
   # the halves' disagreement (rot_deg, trans_m) and, per half, whether the translation lowers
   # its cost (translation_falls); empty if not run
   subsets: dict
-  frame_costs: list  # per used frame [cost at the start, at the result]
+  frame_costs: list  # per used frame [cost at the start, at the result] (the votes' map)
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -141,13 +143,19 @@ class _Problem(NamedTuple):
     return float(np.median(cam[..., 2][w])) if w.any() else 1.0
 
 
-def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | None = None
-             ) -> _Problem:
+def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | None = None,
+             plain: bool = True) -> _Problem:
   """The used frames' problem, or that of the used frames among `subset` (indices), under the
-  search the result ran (`result.config`) on the plain chamfer map: the oriented channels
-  raise every cost by a floor of points whose contour matches no edge, which halved the falls
-  the thresholds were chosen for (5 % became 2-4 % on good three-frame KITTI results)."""
-  config = dataclasses.replace(result.config, orientation_weight=0.0)
+  search the result ran (`result.config`), on the plain chamfer map unless not `plain`.
+
+  The pooled cost, its Hessian and the halves are judged on the plain map: the oriented
+  channels raise every cost by a floor of points whose contour matches no edge, which halved
+  the falls the thresholds were chosen for (5 % became 2-4 % on good three-frame KITTI
+  results). The frames vote on the map the search ran on: on the plain one the frame whose
+  wrong minimum the orientation removes (kitti_object_more 000003) voted down 4 of its folder's
+  20 three-frame results, all of them better than their start (benchmarks/RESULTS.md,
+  "Classical mode, the oriented chamfer")."""
+  config = dataclasses.replace(result.config, orientation_weight=0.0) if plain else result.config
   used = result.used if subset is None else np.isin(np.arange(len(frames)), subset) & result.used
   kept = np.flatnonzero(used)
   points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
@@ -166,7 +174,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
                    "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
   problem = _problem(result, frames)
-  c0, f0 = problem.cost(T_init)
+  c0 = problem.cost(T_init)[0]
   H = problem.hessian(result.T_cam_scan)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
@@ -181,8 +189,9 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if loose:
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
-  c1, f1 = problem.cost(T)
-  frame_costs = np.stack([f0, f1], 1).tolist()
+  c1 = problem.cost(T)[0]
+  votes = _problem(result, frames, plain=False)  # each frame's cost on the searched map
+  frame_costs = np.stack([votes.cost(T_init)[1], votes.cost(T)[1]], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
   if not c1 < c0 * (1.0 - rules.min_decrease):
