@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from drs_vpt_jax import geometry as geo
+from drs_vpt_jax import geometry as geo, viz
 from drs_vpt_jax.align import calibrate, classical
 from drs_vpt_jax.data import kitti
 
@@ -120,7 +120,7 @@ def test_oriented_chamfer_reads_an_edge_along_the_contour_as_the_chamfer_map_doe
   K = np.array([[400.0, 0, 240], [0, 400, 120], [0, 0, 1]])
   config = classical.ClassicalConfig(orientation_weight=0.5)
   P, _, normal, _ = classical.edge_points(points, np.eye(4), K, (240, 480), config)
-  uv = classical._pixels(P, np.eye(4), K)
+  uv = viz.project_scan(P, np.eye(4), K, (240, 480))[0]
   side = np.abs(uv[:, 0] - 240) > 30  # left and right sides (x = +-35 px), away from corners
   top = np.abs(uv[:, 1] - 120) > 25  # top and bottom (y = +-28 px)
   assert side.sum() > 20 and top.sum() > 20  # within 25 deg: the grid's diagonals do not tilt it

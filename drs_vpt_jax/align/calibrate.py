@@ -80,13 +80,13 @@ def _checked(frame: Frame, index: int | None) -> Frame:
   return Frame(image, *(np.asarray(x, np.float64) for x in (K, points, T_init)))
 
 
-def frame_edges(frame: Frame, canvas: tuple[int, int], config: ClassicalConfig) -> FrameEdges:
-  """The image maps (on `canvas`) and the depth-edge points of one checked frame; `stacked`
-  weighs them by the config of the solve (the rig search's differs from the frames')."""
+def frame_edges(frame: Frame, points: tuple[np.ndarray, ...], canvas: tuple[int, int],
+                config: ClassicalConfig) -> FrameEdges:
+  """The image maps of one checked frame for the search `config` (on `canvas`) with its edge
+  points (`classical.edge_points`); `stacked` weighs them (the self-check reads their chamfer
+  channel)."""
   feats, pix_w, _ = classical.image_feature_maps(frame.image, config, canvas)
-  sel, w, normal, jump = classical.edge_points(frame.points, frame.T_init, frame.K,
-                                               frame.image.shape[:2], config)
-  return FrameEdges(feats, pix_w, sel, w, normal, jump)
+  return FrameEdges(feats, pix_w, *points)
 
 
 def point_targets(normal: np.ndarray, config: ClassicalConfig) -> np.ndarray:
@@ -158,7 +158,7 @@ def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
   most = max([len(e.points) for e in edges] + [1])
   n = min(config.max_points, max(64, 1 << (most - 1).bit_length()))
   P, w = np.zeros((len(edges), n, 3), np.float32), np.zeros((len(edges), n), np.float32)
-  targets = np.zeros((len(edges), n, 1 if config.orientation_weight <= 0 else 3), np.float32)
+  targets = np.zeros((len(edges), n, config.channels), np.float32)
   P[..., 2] = 1.0
   for f, e in enumerate(edges):
     m = len(e.points)
@@ -209,9 +209,12 @@ def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig
   canvas = tuple(int(max(s)) for s in zip(*(classical.canvas_hw(f.image.shape[:2],
                                                                  config.canvas_multiple)
                                             for f in frames)))
-  edges = tuple(frame_edges(f, canvas, config) for f in frames)
-  if sum(len(e.points) >= config.min_edge_points for e in edges) >= classical.RIG_FRAMES:
-    config = config.rig_search()
+  # The edge points do not depend on the search (the rig search leaves their settings alone).
+  points = [classical.edge_points(f.points, f.T_init, f.K, f.image.shape[:2], config)
+            for f in frames]
+  if sum(len(p[0]) >= config.min_edge_points for p in points) >= classical.RIG_FRAMES:
+    config = config.rig_search()  # before the maps: its plain map needs no orientation channels
+  edges = tuple(frame_edges(f, p, canvas, config) for f, p in zip(frames, points))
   return solve(frames, edges, canvas, config)
 
 

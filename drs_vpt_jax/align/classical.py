@@ -58,6 +58,7 @@ from scipy import ndimage, spatial
 from drs_vpt_jax.align.gauss_newton import AlignConfig
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.data.transforms import in_view
+from drs_vpt_jax.viz import project_scan
 
 RIG_FRAMES = 8  # frames from which a rig's translation is solved and checked (by halves)
 FROZEN = 1e4  # Marquardt damping that holds a parameter (relative to its Hessian diagonal)
@@ -87,7 +88,8 @@ class ClassicalConfig:
   # what it costs on the chamfer map alone (the self-check's thresholds keep their meaning).
   # 1 (chosen on kitti_object among 0.5-2): single KITTI frames improved rotation in 93-98 %
   # of trials instead of 77-87 %, the worst result 1.36-2.20 deg instead of 2.55-3.27
-  # (benchmarks/RESULTS.md, "Oriented chamfer"). Rigs (`rig_search`) turn it off.
+  # (benchmarks/RESULTS.md, "Classical mode, the oriented chamfer"). Rigs (`rig_search`) turn
+  # it off.
   orientation_weight: float = 1.0
   # (level index, free parameters) in order; see FREE. t_z is held: a few frames barely
   # observe it (rigs of RIG_FRAMES frames or more solve it: `rig_search`).
@@ -141,6 +143,11 @@ class ClassicalConfig:
     return dataclasses.replace(self, stages=tuple((level, "all") for level, _ in self.stages),
                                start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1),
                                orientation_weight=0.0)
+
+  @property
+  def channels(self) -> int:
+    """D of F_I and the points' targets: the chamfer map, and the orientation's two."""
+    return 3 if self.orientation_weight > 0 else 1
 
   @property
   def channel_scale(self) -> float:
@@ -218,7 +225,8 @@ def surround_mean(magnitude: np.ndarray, inner: float, outer: float) -> np.ndarr
 
 
 def edge_map(gray: np.ndarray, valid: np.ndarray, sigma: float, fraction: float,
-             inhibition: float = 0.0, surround: float = 5.0, floor: float = 0.3) -> np.ndarray:
+             inhibition: float = 0.0, surround: float = 5.0, floor: float = 0.3,
+             gradients: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
   """Edges [h, w] bool: the strongest `fraction` of the valid pixels by thinned gradient
   magnitude (`edge_strength`) among those that are not texture.
 
@@ -229,9 +237,9 @@ def edge_map(gray: np.ndarray, valid: np.ndarray, sigma: float, fraction: float,
   has mostly flat image about it and survives; 0 turns the suppression off. Where texture
   took most of the budget, the candidates that fill it must still reach `floor` x the
   magnitude that would have been the threshold without suppression, so removing texture
-  does not promote noise.
+  does not promote noise. `gradients`: the Sobel (gx, gy) of `gray` at `sigma`, if computed.
   """
-  gx, gy = _gradients(gray, sigma)
+  gx, gy = gradients or _gradients(gray, sigma)
   magnitude = np.hypot(gx, gy)
   strength = _thin(magnitude, gx, gy)
   if not valid.any():
@@ -274,9 +282,9 @@ def orientation_map(edges: np.ndarray, theta: np.ndarray, tau: float, smoothing:
 def weighted(maps: np.ndarray, config: ClassicalConfig) -> np.ndarray:
   """F_I [..., D] of `image_feature_maps`' maps [..., C] under `config`: the chamfer map alone
   (D = 1) where orientation_weight is 0, else (chamfer, weight x orientation) x channel_scale."""
-  if config.orientation_weight <= 0:
+  if config.channels == 1:
     return maps[..., :1]
-  if maps.shape[-1] != 3:
+  if maps.shape[-1] != config.channels:
     raise ValueError("orientation_weight > 0 needs the maps computed with it (3 channels)")
   return config.channel_scale * np.concatenate([maps[..., :1],
                                                 config.orientation_weight * maps[..., 1:]], -1)
@@ -316,10 +324,11 @@ def image_feature_maps(image: np.ndarray, config: ClassicalConfig = ClassicalCon
     if abs(factor * scale - 1) > 1e-6 or ch % factor or cw % factor:
       raise ValueError(f"level scale {scale} must be 1/n with n dividing the canvas {ch}x{cw}")
     g, valid = _downsample(gray, factor), _downsample(inside, factor) > 0.999
-    edges = edge_map(g, valid, sigma, frac, config.surround_inhibition, config.surround_ratio)
+    gx, gy = _gradients(g, sigma)
+    edges = edge_map(g, valid, sigma, frac, config.surround_inhibition, config.surround_ratio,
+                     gradients=(gx, gy))
     f = chamfer_map(edges, tau, config.dt_smoothing)[..., None]
-    if config.orientation_weight > 0:
-      gx, gy = _gradients(g, sigma)
+    if config.channels == 3:
       f = np.concatenate([f, orientation_map(edges, np.arctan2(gy, gx), tau,
                                              config.dt_smoothing)], -1)
     feats.append(f)
@@ -414,16 +423,10 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
   shifted = rays[order] + config.contour_shift * (rays[across[order]] - rays[order])
   at_contour = shifted / np.linalg.norm(shifted, axis=1, keepdims=True) * rng[order, None]
   step = (rays[order] + 1e-3 * toward[order]) * rng[order, None]  # 0.06 deg toward the background
-  normal = _pixels(step, T_init, K) - _pixels(points[order], T_init, K)
+  pixels = lambda x: project_scan(x, T_init, K, image_hw)[0]
+  normal = pixels(step) - pixels(points[order])
   normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
   return at_contour, weight[order], normal, jump
-
-
-def _pixels(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
-  """Pixel coordinates [N, 2] of scan points [N, 3] (in front of the camera) at T_cam_scan."""
-  cam = points @ T[:3, :3].T + T[:3, 3]
-  uvw = cam @ K.T
-  return uvw[:, :2] / np.maximum(uvw[:, 2:], 1e-9)
 
 
 # ---------------------------------------------------------------------------------- solver

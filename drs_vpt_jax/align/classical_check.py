@@ -174,7 +174,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     return Verdict("rejected", "rejected: the refinement failed (too few edge points or no "
                    "start solved); the start is kept", T_init, np.inf, np.inf, {}, (), {}, [])
   problem = _problem(result, frames)
-  c0 = problem.cost(T_init)[0]
+  c0, f0 = problem.cost(T_init)
   H = problem.hessian(result.T_cam_scan)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
@@ -189,9 +189,11 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if loose:
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
-  c1 = problem.cost(T)[0]
-  votes = _problem(result, frames, plain=False)  # each frame's cost on the searched map
-  frame_costs = np.stack([votes.cost(T_init)[1], votes.cost(T)[1]], 1).tolist()
+  c1, f1 = problem.cost(T)
+  if problem.config != result.config:  # each frame votes on the map the search ran on
+    votes = _problem(result, frames, plain=False)
+    f0, f1 = votes.cost(T_init)[1], votes.cost(T)[1]
+  frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
   if not c1 < c0 * (1.0 - rules.min_decrease):

@@ -192,11 +192,16 @@ def init_params(config: DRSVPTConfig, rng: Array) -> dict:
   return init.lower(rng).compile({"xla_backend_optimization_level": 0})(rng)
 
 
-@functools.cache
 def abstract_params(config: DRSVPTConfig) -> dict:
-  """The params' tree of jax.ShapeDtypeStruct, nothing allocated. Cached per config: tracing
-  the model's init is seconds (tiny preset) to 13 s (full) on a CPU, and the converters, the
-  checkpoint restores and the ahead-of-time compiles of one process ask for the same tree."""
+  """The params' tree of jax.ShapeDtypeStruct, nothing allocated; a fresh tree on each call,
+  of one cached trace per config: tracing the model's init is seconds (tiny preset) to 13 s
+  (full) on a CPU, and the converters, the checkpoint restores and the ahead-of-time compiles
+  of one process ask for the same tree."""
+  return jax.tree.map(lambda x: x, _traced_params(config))
+
+
+@functools.cache
+def _traced_params(config: DRSVPTConfig) -> dict:
   return jax.eval_shape(lambda: init_params(config, jax.random.key(0)))["params"]
 
 
