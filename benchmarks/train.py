@@ -22,6 +22,24 @@ import time
 import numpy as np
 
 
+def load_config(spec: str, overrides: list[str]):
+  """The config of `FILE[:VARIANT]` with `a.b=value` overrides (typed as the field)."""
+  import importlib.util
+  path, _, variant = spec.partition(":")
+  module_spec = importlib.util.spec_from_file_location("config", path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  cfg = module.get_config(variant) if variant else module.get_config()
+  for item in overrides:
+    key, value = item.split("=", 1)
+    node = cfg
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = type(node[leaf])(value) if node[leaf] is not None else value
+  return cfg
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--config", default="configs/mix.py:synthetic")
@@ -31,27 +49,13 @@ def main():
   args = parser.parse_args()
 
   import jax
-  from ml_collections import config_flags  # noqa: F401 (for the config file's imports)
-  import importlib.util
 
   from drs_vpt_jax import losses, parallel, train
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.optim import OptimConfig, make_optimizer
   from drs_vpt_jax.utils.config import replace_nested
 
-  path, _, variant = args.config.partition(":")
-  spec = importlib.util.spec_from_file_location("config", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  cfg = module.get_config(variant) if variant else module.get_config()
-  for item in args.set:
-    key, value = item.split("=", 1)
-    node = cfg
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = type(node[leaf])(value) if node[leaf] is not None else value
-
+  cfg = load_config(args.config, args.set)
   model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   model = drs_vpt.DRSVPT(model_config)
   mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)

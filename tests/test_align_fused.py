@@ -62,11 +62,16 @@ def _assert_close(a, b):
                                     align.RobustKernel("huber", 0.3),
                                     align.RobustKernel("barron", 0.2, 1.0)],
                          ids=lambda r: r.name)
-def test_fused_equals_xla_path_under_vmap(robust):
+@pytest.mark.parametrize("normalize", [False, True], ids=["raw", "normalized"])
+def test_fused_equals_xla_path_under_vmap(robust, normalize):
   T, P, level, K = _problem()
+  if normalize:  # features of every norm: the map's and the points' (normalised after sampling)
+    scale = np.random.default_rng(3).uniform(0.2, 3.0, level.image_features.shape[:-1] + (1,))
+    level = level._replace(image_features=level.image_features * scale,
+                           point_features=level.point_features * 2.5)
+  config = lambda c: dataclasses.replace(c, robust=robust, normalize_features=normalize)
   run = lambda c: jax.jit(jax.vmap(lambda *a: accumulate_normal_equations(*a, c)))(T, P, level, K)
-  fused_ne, xla_ne = run(dataclasses.replace(FUSED, robust=robust)), run(
-      dataclasses.replace(XLA, robust=robust))
+  fused_ne, xla_ne = run(config(FUSED)), run(config(XLA))
   assert 0 < int(fused_ne.num_valid.min()) < P.shape[1] - 6  # the bad points do not count
   _assert_close(fused_ne, xla_ne)
 

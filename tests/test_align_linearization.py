@@ -1,5 +1,7 @@
 """Residuals, analytic Jacobian, robust weights and normal equations of one level."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,15 +55,19 @@ def test_cauchy_is_pixloc_scaled_barron_and_barron_limits():
     align.RobustKernel("tukey")
 
 
-def test_residual_jacobian_matches_finite_differences_float64():
+@pytest.mark.parametrize("normalize", [False, True], ids=["raw", "normalized"])
+def test_residual_jacobian_matches_finite_differences_float64(normalize):
   with jax.enable_x64(True):
     T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64)
-    lin = _linearize(T, P, fp, wp, fi, wi, K)
+    if normalize:  # maps of varying norm, so that normalising after sampling matters
+      fi = fi * (1.5 + jnp.sin(jnp.arange(fi.shape[1]) / 7.0))[None, :, None]
+    linearize = jax.jit(functools.partial(align.linearize, normalize=normalize))
+    lin = linearize(T, P, fp, wp, fi, wi, K)
     J = np.asarray(align.jacobian(lin))
 
     @jax.jit
     def residual(xi):
-      return _linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, fi, wi, K).residual
+      return linearize(geo.matmul(geo.se3_exp(xi), T), P, fp, wp, fi, wi, K).residual
 
     eps = 1e-6
     fd = np.stack([(np.asarray(residual(jnp.asarray(e))) - np.asarray(residual(jnp.asarray(-e))))

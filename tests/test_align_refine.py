@@ -34,13 +34,15 @@ def test_undamped_step_equals_jaxopt_gauss_newton():
   xi, ok, _ = jax.jit(align.gn_step, static_argnums=5)(T, P, lvl, K, 0.0, config)
 
   # The same least-squares problem for jaxopt: IRLS weights and validity frozen at T,
-  # residual sqrt(w) (F_P - F_I(pi(exp(xi) T P))) with jaxopt's own autodiff Jacobian.
-  lin = align.linearize(T, P, *lvl, K)
+  # residual sqrt(w) (F_P / |F_P| - s / |s|), s = F_I(pi(exp(xi) T P)) (the default config
+  # normalises after sampling), with jaxopt's own autodiff Jacobian.
+  lin = align.linearize(T, P, *lvl, K, normalize=True)
   w = lin.weight * kernel(jnp.sum(lin.residual**2, -1))[1]
+  unit = align.residuals.l2_normalize  # |x| clamped at 1e-6: no NaN off the map
 
   def residual(x):
     uv, _ = geo.project(geo.transform(geo.matmul(geo.se3_exp(x), T), P), K, (60, 80))
-    r = lvl.point_features - geo.bilinear_sample(lvl.image_features, uv)[0]
+    r = unit(lvl.point_features) - unit(geo.bilinear_sample(lvl.image_features, uv)[0])
     return (jnp.sqrt(w)[:, None] * jnp.where(lin.valid[:, None], r, 0.0)).ravel()
 
   ref = jax.jit(lambda x0: jaxopt.GaussNewton(residual_fun=residual, maxiter=1).run(x0).params)(

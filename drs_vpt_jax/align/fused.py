@@ -57,7 +57,8 @@ def _ffi_normal_equations(T: Array, points: Array, level: PyramidLevel, K: Array
   H, g, cost, count = call(
       T, points, level.point_features, level.point_weights, level.image_features,
       level.image_weights, K, border=np.float32(config.border),
-      min_depth=np.float32(config.min_depth), robust_kind=np.int32(ROBUST_KINDS[robust.name]),
+      min_depth=np.float32(config.min_depth), normalize=np.int32(config.normalize_features),
+      robust_kind=np.int32(ROBUST_KINDS[robust.name]),
       robust_scale=np.float32(robust.scale), robust_alpha=np.float32(robust.alpha))
   return NormalEquations(H, g, cost, count)
 

@@ -39,6 +39,9 @@ class AlignConfig:
   min_depth: float = 1e-3  # metres; closer points are invalid
   min_points: int = 10  # fewer valid points: the element keeps its pose and fails
   rcond: float = 1e-6  # singularity threshold on the Jacobi-scaled Hessian's pivots
+  # Unit features where they meet: each point's, and the map's bilinear sample normalised
+  # after sampling (residuals.linearize; PixLoc's unit features without the pull towards cell
+  # centres that normalising the cells before interpolating adds).
   normalize_features: bool = True
   detach_between_levels: bool = True
   remat: bool = False  # jax.checkpoint each iteration (memory for backward)
@@ -118,7 +121,8 @@ def _summed_blocks(T: Array, points: Array, level: PyramidLevel, K: Array, chunk
                    config: AlignConfig) -> NormalEquations:
   def system(p, f, w):
     lin = linearize(T, p, f, w, level.image_features, level.image_weights, K,
-                    border=config.border, min_depth=config.min_depth)
+                    border=config.border, min_depth=config.min_depth,
+                    normalize=config.normalize_features)
     return normal_equations(lin, config.robust)
 
   if chunk == points.shape[0]:

@@ -7,8 +7,9 @@ each gets its own intrinsics by scaling K with the map/image size ratio. Between
 pose is passed on under stop_gradient (PixLoc), so each level's loss trains that level.
 
 Choices the paper leaves open, made here (PixLoc's defaults):
-  - features are L2-normalised per point and per pixel before aligning (`normalize_features`),
-    so the Cauchy scale 0.1 is meaningful;
+  - features are unit vectors where they meet (`normalize_features`): each point's, and the
+    image map's bilinear sample, normalised after sampling (residuals.linearize), so the
+    Cauchy scale 0.1 is meaningful;
   - damping is Marquardt-style per parameter, fixed or learned (`solver.damping_from_logit`);
   - a border of 2 pixels at every level keeps the bilinear taps inside the map.
 """
@@ -51,10 +52,6 @@ def level_intrinsics(K: Array, image_hw: tuple[int, int], level_hw: tuple[int, i
   return geo.scale_intrinsics(K, (level_hw[1] / image_hw[1], level_hw[0] / image_hw[0]))
 
 
-def _l2_normalize(x: Array, eps: float = 1e-6) -> Array:
-  return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, -1, keepdims=True), eps * eps))
-
-
 def _solve_batch(T: Array, points: Array, level: PyramidLevel, K: Array, damping: Array,
                  config: AlignConfig) -> tuple[Array, Array, LevelTrace]:
   """`gauss_newton` for every batch element, by lax.map or vmap (`AlignConfig.batch_mode`)."""
@@ -77,9 +74,6 @@ def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Arra
   T = T_init
   outputs = []
   for i, (lam, level) in enumerate(zip(damping, levels)):
-    if config.normalize_features:
-      level = level._replace(point_features=_l2_normalize(level.point_features),
-                             image_features=_l2_normalize(level.image_features))
     K_level = (level_intrinsics(K, image_hw, level.image_features.shape[1:3])
                if pixel_maps is None else geo.map_intrinsics(K, *pixel_maps[i]))
     T, failed, trace = _solve_batch(T, points, level, K_level, lam, config)

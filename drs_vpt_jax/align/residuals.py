@@ -9,6 +9,12 @@ The full Jacobian is never built in the solver: with G_j = dF_I/du (D x 2) and
 A_j = du/dxi (2 x 6), J_j^T J_j = A_j^T (G_j^T G_j) A_j and J_j^T r_j = -A_j^T G_j^T r_j, so the
 per-point work is O(D) instead of O(36 D) (`normal_equations`).
 
+With `normalize`, both features are unit vectors where they meet: F_P,j / |F_P,j| against
+the bilinear sample of the raw map, normalised after sampling, s^ = s / |s|, whose derivative
+is (I - s^ s^^T) ds/du / |s|. (Normalising each cell first and interpolating the unit cells
+would leave a residual of 1 - |blend| between cells even at the truth: a pull of every point
+towards cell centres that moves the energy's minimum; align/oracle.py measures it.)
+
 A point counts when it projects in front of the camera inside the map minus a border, has
 positive weight, and every quantity it contributes to the normal equations is finite; the
 finiteness test runs on the per-point reductions (|r|^2, G^T G, G^T r), not on the D-wide rows,
@@ -51,13 +57,31 @@ def uv_jacobian(p_cam: Array, K: Array, min_depth: float) -> Array:
   return jnp.concatenate([du_dp, du_domega], -1)
 
 
+NORM_EPS = 1e-6  # |F| below this is treated as this (the fused kernel's too)
+
+
+def l2_normalize(x: Array) -> Array:
+  """x / max(|x|, NORM_EPS) over the last axis."""
+  return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, -1, keepdims=True), NORM_EPS**2))
+
+
+def normalized_sample(sampled: Array, grad: Array) -> tuple[Array, Array]:
+  """(s^ [N, D], ds^/du and ds^/dv [2, N, D]) of bilinear samples s [N, D] and their
+  gradient [2, N, D]: s^ = s / |s|, ds^ = (ds - s^ (s^ . ds)) / |s|."""
+  inv = jax.lax.rsqrt(jnp.maximum(jnp.sum(sampled * sampled, -1, keepdims=True), NORM_EPS**2))
+  unit = sampled * inv
+  along = jnp.sum(unit[None] * grad, -1, keepdims=True)
+  return unit, (grad - unit[None] * along) * inv[None]
+
+
 def linearize(T_cam_scan: Array, points: Array, point_features: Array, point_weights: Array,
               image_features: Array, image_weights: Array, K: Array, *, border: float = 2.0,
-              min_depth: float = 1e-3) -> Linearization:
+              min_depth: float = 1e-3, normalize: bool = False) -> Linearization:
   """Residuals and Jacobian factors of one level at one pose.
 
   T_cam_scan [4, 4]; points [N, 3] in the scan frame; point_features [N, D];
   point_weights [N]; image_features [H, W, D]; image_weights [H, W]; K [3, 3] of this level.
+  normalize: unit point features against the map's samples normalised after sampling.
   (Features and confidences are sampled separately: packing them into one [H, W, D + 1] map
   saves a gather but costs slicing copies, measured slower on CPU.)
   """
@@ -65,6 +89,9 @@ def linearize(T_cam_scan: Array, points: Array, point_features: Array, point_wei
   p_cam = geo.transform(T_cam_scan, points)
   uv, in_view = geo.project(p_cam, K, (h, w), border, min_depth)
   sampled, grad = geo.bilinear_sample(image_features, uv)
+  if normalize:
+    point_features = l2_normalize(point_features)
+    sampled, grad = normalized_sample(sampled, grad)
   weight = point_weights * geo.bilinear_sample(image_weights[..., None], uv)[0][:, 0]
   valid = in_view & (weight > 0) & jnp.isfinite(weight)
   return Linearization(point_features - sampled, grad, uv_jacobian(p_cam, K, min_depth),

@@ -1,6 +1,7 @@
 """Sources by name, for configs: `make_source({"kind": ..., **arguments})`.
 
-  synthetic      SyntheticScenes(SyntheticConfig(**scenes), split, size)
+  synthetic      SyntheticScenes(SyntheticConfig(**scenes), split, size); with `cache` (a
+                 folder) read through scene_cache.CachedScenes: each scene rendered once
   kitti_odometry KittiOdometry(root, sequences, cameras)
   kitti_object   KittiObject(root, split)
   kitti_raw      KittiRaw(root, drives, camera): a raw-release day folder and its drives
@@ -35,13 +36,15 @@ from typing import Any, Mapping
 from drs_vpt_jax.data import argoverse2, covisibility, eth3d, generic, grandtour, kitti
 from drs_vpt_jax.data import megadepth, nuscenes
 from drs_vpt_jax.data import oxford_spires, pandaset, sevenscenes, synthetic, twelvescenes, wai
-from drs_vpt_jax.data import scannetpp, wildrgbd
+from drs_vpt_jax.data import scannetpp, scene_cache, wildrgbd
 
 
-def _synthetic(scenes: Mapping | None = None, split: str = "train", size: int = 100_000):
+def _synthetic(scenes: Mapping | None = None, split: str = "train", size: int = 100_000,
+               cache: str | None = None):
   config = synthetic.SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v
                                         for k, v in (scenes or {}).items()})
-  return synthetic.SyntheticScenes(config, split, size)
+  source = synthetic.SyntheticScenes(config, split, size)
+  return source if cache is None else scene_cache.CachedScenes(source, cache)
 
 
 def _posed_depth(reader):

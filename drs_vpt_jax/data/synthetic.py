@@ -244,8 +244,9 @@ def _camera_0(kind: str, prims: list[Primitive], rng: np.random.Generator) -> np
   return look_at(pos, rng.choice([0.0, np.pi]) + rng.uniform(-0.5, 0.5), rng.uniform(-0.1, 0.05))
 
 
-def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sample:
-  """The sample of one seed (deterministic)."""
+def _scene(seed: int, config: SyntheticConfig):
+  """(kind, primitives, renderer, T_world_cam0, rng) of one seed, the rng where the views'
+  draws begin."""
   rng = np.random.default_rng(seed)
   kind = config.kind if config.kind != "mixed" else ("room", "street")[seed % 2]
   prims = room(rng) if kind == "room" else street(rng)
@@ -255,8 +256,23 @@ def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sam
                  falloff=4.0)
   else:  # the sun
     r = Renderer(prims, 1e4 * np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 1.0]), np.inf)
+  return kind, prims, r, _camera_0(kind, prims, rng), rng
+
+
+def view0_geometry(seed: int, config: SyntheticConfig = SyntheticConfig()
+                   ) -> tuple[np.ndarray, np.ndarray]:
+  """View 0's z-depth [H, W] (0: nothing hit) and camera-frame normals [H, W, 3] of a seed,
+  as `render_sample` renders them (the oracle features of align/oracle.py)."""
+  _, _, r, T0, _ = _scene(seed, config)
+  _, depth, normals = r.view(T0, _intrinsics(config.image_hw, config.fov_deg), config.image_hw,
+                             shade=False)
+  return depth, (normals @ T0[:3, :3]).astype(np.float32)
+
+
+def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sample:
+  """The sample of one seed (deterministic)."""
+  kind, prims, r, T0, rng = _scene(seed, config)
   K = _intrinsics(config.image_hw, config.fov_deg)
-  T0 = _camera_0(kind, prims, rng)
   views = [r.view(T0, K, config.image_hw)]
   poses = [T0]
   for _ in range(config.num_views - 1):

@@ -7,6 +7,9 @@
 // H = sum w A^T (G^T G) A and g = -sum w A^T G^T r, the cost and the count, accumulated in
 // float64. No [N, D] intermediate is written. Points that do not count contribute nothing;
 // the rules are residuals.py's (in view, positive finite weight, finite reductions).
+// With `normalize`, the six reductions of the unit point feature against the normalised
+// sample s^ = s / |s| (residuals.normalized_sample) follow from ten dot products of the raw
+// point feature f, sample s and its gradients a = ds/du, b = ds/dv, still in one pass.
 //
 // Leading dimensions are batch dimensions (vmap's "expand_dims": an input's is the output's
 // size or 1, shared; drs_vpt::ElementIndex):
@@ -29,6 +32,7 @@ namespace {
 
 constexpr int64_t kPrefetch = 16;  // points ahead whose feature taps are prefetched
 constexpr int64_t kTaskPoints = 4096;  // points per task of the thread pool
+constexpr float kNormEps = 1e-6f;  // residuals.NORM_EPS
 
 enum Robust : int32_t { kL2 = 0, kCauchy = 1, kBarron = 2, kHuber = 3 };
 
@@ -72,6 +76,7 @@ struct Problem {
   const float *T, *points, *point_features, *point_weights, *image_features, *image_weights, *K;
   int64_t n, h, w, d;
   float border, min_depth;
+  bool normalize;
   Kernel robust;
   std::vector<int64_t> index[7];
 };
@@ -91,6 +96,46 @@ struct Sums {
     count += o.count;
   }
 };
+
+// |r|^2, g_u.g_u, g_u.g_v, g_v.g_v, g_u.r, g_v.r of the unit point feature f / |f| against
+// the normalised bilinear sample s^ = s inv (inv = 1 / max(|s|, eps)), whose gradients are
+// g = (a - s^ (s^.a)) inv, from ten dot products over D. With q = s^.s^ (1 unless |s| < eps),
+// sa = s^.a, sb = s^.b, fs = f^.s^: |r|^2 = f^.f^ - 2 fs + q, g_u.g_u = inv^2 (a.a - sa^2 (2 - q)),
+// g_u.r = inv (a.f^ - sa fs - sa (1 - q)), and likewise for v.
+void Reductions(const float* f, const float* const tap[4], float ax, float ay, int64_t d,
+                float* sq, float* guu, float* guv, float* gvv, float* bu, float* bv) {
+  float ff = 0, fs = 0, ss = 0, aa = 0, ab = 0, bb = 0, sa = 0, sb = 0, af = 0, bf = 0;
+#pragma omp simd reduction(+ : ff, fs, ss, aa, ab, bb, sa, sb, af, bf)
+  for (int64_t c = 0; c < d; ++c) {
+    const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
+    const float top = f00 + ax * (f10 - f00);
+    const float bottom = f01 + ax * (f11 - f01);
+    const float s = top + ay * (bottom - top);
+    const float a = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
+    const float b = bottom - top;
+    ff += f[c] * f[c];
+    fs += f[c] * s;
+    ss += s * s;
+    aa += a * a;
+    ab += a * b;
+    bb += b * b;
+    sa += s * a;
+    sb += s * b;
+    af += a * f[c];
+    bf += b * f[c];
+  }
+  const float eps2 = kNormEps * kNormEps;
+  const float inv = 1.0f / std::sqrt(std::fmax(ss, eps2));
+  const float finv = 1.0f / std::sqrt(std::fmax(ff, eps2));
+  const float q = ss * inv * inv;
+  const float sa_u = sa * inv, sb_u = sb * inv, fs_u = fs * inv * finv;
+  *sq = ff * finv * finv - 2.0f * fs_u + q;
+  *guu = inv * inv * (aa - sa_u * sa_u * (2.0f - q));
+  *guv = inv * inv * (ab - sa_u * sb_u * (2.0f - q));
+  *gvv = inv * inv * (bb - sb_u * sb_u * (2.0f - q));
+  *bu = inv * (af * finv - sa_u * fs_u - sa_u * (1.0f - q));
+  *bv = inv * (bf * finv - sb_u * fs_u - sb_u * (1.0f - q));
+}
 
 // The sums over points [begin, end) of element b.
 void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* out) {
@@ -151,20 +196,24 @@ void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* 
 
     const float* f = pf + d * j;
     float sq = 0, guu = 0, guv = 0, gvv = 0, bu = 0, bv = 0;
+    if (pr.normalize) {
+      Reductions(f, tap, ax, ay, d, &sq, &guu, &guv, &gvv, &bu, &bv);
+    } else {
 #pragma omp simd reduction(+ : sq, guu, guv, gvv, bu, bv)
-    for (int64_t c = 0; c < d; ++c) {
-      const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
-      const float top = f00 + ax * (f10 - f00);
-      const float bottom = f01 + ax * (f11 - f01);
-      const float r = f[c] - (top + ay * (bottom - top));
-      const float gu = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
-      const float gv = bottom - top;
-      sq += r * r;
-      guu += gu * gu;
-      guv += gu * gv;
-      gvv += gv * gv;
-      bu += gu * r;
-      bv += gv * r;
+      for (int64_t c = 0; c < d; ++c) {
+        const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
+        const float top = f00 + ax * (f10 - f00);
+        const float bottom = f01 + ax * (f11 - f01);
+        const float r = f[c] - (top + ay * (bottom - top));
+        const float gu = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
+        const float gv = bottom - top;
+        sq += r * r;
+        guu += gu * gu;
+        guv += gu * gv;
+        gvv += gv * gv;
+        bu += gu * r;
+        bv += gv * r;
+      }
     }
     // du/dxi: [du/dp', p' x (du/dp' rows)] for the left update (residuals.uv_jacobian).
     const float iz = 1.0f / zc;
@@ -205,7 +254,8 @@ ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
                                ffi::Buffer<ffi::F32> point_weights,
                                ffi::Buffer<ffi::F32> image_features,
                                ffi::Buffer<ffi::F32> image_weights, ffi::Buffer<ffi::F32> K,
-                               float border, float min_depth, int32_t robust_kind,
+                               float border, float min_depth, int32_t normalize,
+                               int32_t robust_kind,
                                float robust_scale, float robust_alpha,
                                ffi::ResultBuffer<ffi::F32> H, ffi::ResultBuffer<ffi::F32> g,
                                ffi::ResultBuffer<ffi::F32> cost,
@@ -224,7 +274,7 @@ ffi::Error NormalEquationsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> T,
   Problem problem{T.typed_data(), points.typed_data(), point_features.typed_data(),
                   point_weights.typed_data(), image_features.typed_data(),
                   image_weights.typed_data(), K.typed_data(), n, fdims[fr - 3], fdims[fr - 2],
-                  fdims[fr - 1], border, min_depth,
+                  fdims[fr - 1], border, min_depth, normalize != 0,
                   Kernel{robust_kind, robust_scale, robust_alpha}};
   const ffi::Span<const int64_t> dims[7] = {
       T.dimensions(), pdims, point_features.dimensions(), point_weights.dimensions(), fdims,
@@ -274,6 +324,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DrsVptNormalEquations, NormalEquationsImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // K
                                   .Attr<float>("border")
                                   .Attr<float>("min_depth")
+                                  .Attr<int32_t>("normalize")
                                   .Attr<int32_t>("robust_kind")
                                   .Attr<float>("robust_scale")
                                   .Attr<float>("robust_alpha")
