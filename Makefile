@@ -1,6 +1,7 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
 # make test-fast  the same without the slow tests (training subprocesses, TPU compile): the edit loop
 # make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~15 min)
+# make train-long  the same task for up to 2 hours (configs/mix.py:synthetic_long), resumable
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -9,7 +10,7 @@ STAMP := $(VENV)/.installed
 # torch extra from pulling a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install test test-fast train demo demo-features bench clean
+.PHONY: install test test-fast train train-long demo demo-features bench clean
 
 install: $(STAMP)
 
@@ -31,6 +32,12 @@ test-fast: $(STAMP)
 train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
 	    --workdir out/train_synthetic
+
+# At most 2 hours on 2 CPU cores (configs/mix.py:synthetic_long); rerun in the same workdir to
+# resume. In the background: nohup make train-long > out/train_long.log 2>&1 &
+train-long: $(STAMP)
+	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic_long \
+	    --workdir out/train_long
 
 # A rendered street: its LiDAR sweep aligned to the image by the classical mode (out/demo).
 demo: $(STAMP)

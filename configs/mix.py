@@ -1,4 +1,5 @@
-r"""Training configs: the paper's mix (`full`) and the embedded synthetic default (`synthetic`).
+r"""Training configs: the paper's mix (`full`) and the embedded synthetic default (`synthetic`,
+and its 2-hour version `synthetic_long` for `make train-long`).
 
   python -m drs_vpt_jax.train --config configs/mix.py:synthetic --workdir out/train_synthetic
   python -m drs_vpt_jax.train --config configs/mix.py:full --workdir gs://bucket/run \
@@ -121,14 +122,17 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
                                            "align": {"batch_mode": "vmap"}})
   scenes = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
                 map_views=3, map_hw=(45, 60))
+  # Scenes are rendered once into the scene cache (data/scene_cache.py) and then read: a
+  # resumed run, a second run and `make train-long`'s later epochs never ray cast again.
+  cache = "~/.cache/drs_vpt_jax/scenes"
   c.data.sources = {"synthetic": dict(kind="synthetic", scenes=scenes, split="train",
-                                      size=100_000)}
+                                      size=100_000, cache=cache)}
   c.data.weights = {"synthetic": 1.0}
   c.data.pipeline.update(batch_size=2, image_hw=(112, 154), point_budget=1500, max_translation=1.0,
                          max_yaw_deg=20.0, scan_frame="sensor", random_crop=False, num_workers=0)
   c.data.grid_size = 0.1
   c.eval = dict(sources={"heldout": dict(kind="synthetic", scenes=scenes, split="heldout",
-                                         size=64)},
+                                         size=64, cache=cache)},
                 every=500, batches=32, batch_size=2)
   # The paper's pixel loss rewards pushing a misaligned scan away from the camera (its image
   # shrinks, and every residual with it); the depth term removes that drift (align/loss.py).
@@ -140,6 +144,17 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # refinement from L_reproj, half of it started near the truth (PixLoc's training starts).
   c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2,
                  gt_starts=dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0))
+
+
+def _synthetic_long(c: ml_collections.ConfigDict) -> None:
+  """`synthetic` for `make train-long` (about 2 hours on 2 CPU cores at 0.6 s a step,
+  resumable): 10,000 training scenes, each rendered once into the scene cache and seen about
+  twice with fresh perturbations, and 6.7x the steps; evaluations every 2,000 steps."""
+  _synthetic(c)
+  c.data.sources.synthetic.size = 10_000
+  c.optim.update(total_steps=10_000, warmup_steps=300)
+  c.train.update(steps=10_000, checkpoint_every=500, keep=2)
+  c.eval.every = 2_000
 
 
 # `full` per TPU chip, from ahead-of-time compiles of its train step (python -m drs_vpt_jax.aot;
@@ -170,7 +185,7 @@ def _on_tpu(chip: str):
 
 def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c = _base()
-  variants = {"full": _full, "synthetic": _synthetic} | {
+  variants = {"full": _full, "synthetic": _synthetic, "synthetic_long": _synthetic_long} | {
       f"full_{chip}": _on_tpu(chip) for chip in TPU_RECIPES}
   if arg not in variants:
     raise ValueError(f"unknown variant {arg!r}; expected one of {sorted(variants)}")

@@ -41,7 +41,8 @@ def _series(records: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
 
 def training_curves(metrics_path: str, out_path: str) -> str:
   """curves.png of a run's metrics.jsonl: loss terms (log scale), then per held-out source the
-  median rotation and translation error of every pose (prior dashed)."""
+  median rotation and translation error of every pose (log scale, the prior dashed: the
+  no-learning reference)."""
   plt = _pyplot()
   records = read_metrics(metrics_path)
   eval_keys = sorted({k for r in records for k in r if k.startswith("eval/") and
@@ -63,8 +64,9 @@ def training_curves(metrics_path: str, out_path: str) -> str:
         pose = key.split("/")[2]
         steps, values = _series(records, key)
         ax.plot(steps, values, "--s" if pose == "prior" else "-o", ms=3, label=pose)
-      ax.set(xlabel="step", ylabel=unit, title=f"{source}: median {metric.split('_')[0]} error")
-      ax.set_ylim(bottom=0)
+      # Log axis: the untrained model's 150 deg would flatten the 1-12 deg that matter.
+      ax.set(xlabel="step", ylabel=unit, yscale="log",
+             title=f"{source}: median {metric.split('_')[0]} error")
       ax.legend(fontsize=7)
   fig.tight_layout()
   os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)

@@ -206,8 +206,9 @@ def write_pictures(workdir: str, poses_fn, params, batches: list[dict], scenes: 
 
 
 def evaluate(eval_fn, params, evals) -> dict[str, float]:
-  """Median errors per held-out source and pose (raw head, each level); evals: (name, batches);
-  eval_fn: (params, batch) -> (registration_errors, registration_poses)."""
+  """Median, 90th percentile and worst errors per held-out source and pose (prior, raw head,
+  each level); evals: (name, batches); eval_fn: (params, batch) -> (registration_errors,
+  registration_poses)."""
   results = {}
   for name, batches in evals:
     collected: dict[str, list] = {}
@@ -215,7 +216,10 @@ def evaluate(eval_fn, params, evals) -> dict[str, float]:
       for k, v in eval_fn(params, jax.tree.map(jnp.asarray, batch))[0].items():
         collected.setdefault(k, []).append(np.asarray(v))
     for k, v in collected.items():  # NaN: an element with no voxel in view (reproj_px)
-      results[f"eval/{name}/{k}_median"] = float(np.nanmedian(np.concatenate(v)))
+      v = np.concatenate(v)
+      results[f"eval/{name}/{k}_median"] = float(np.nanmedian(v))
+      results[f"eval/{name}/{k}_p90"] = float(np.nanpercentile(v, 90))
+      results[f"eval/{name}/{k}_max"] = float(np.nanmax(v))
   return results
 
 
@@ -434,21 +438,21 @@ def as_untrained(results: dict[str, float]) -> dict[str, float]:
 
 def report(results: dict[str, float]) -> str:
   """The held-out errors as a small table: one row per model (untrained / trained), source and
-  pose (the raw scan-pose head, then after each pyramid level)."""
+  pose (the raw scan-pose head, then after each pyramid level): median / p90 / worst."""
   rows = {}
   for k, v in results.items():
     _, source, pose_metric = k.split("/", 2)
     model, source = source.split(":") if ":" in source else ("trained", source)
     pose, metric = pose_metric.split("/")
     rows.setdefault((model, source, pose), {})[metric] = v
-  lines = [f"{'held-out registration error (median)':40s} {'rot [deg]':>10s} {'trans [m]':>10s}"
-           f" {'reproj [px]':>12s}"]
+  cell = lambda m, metric, fmt: " / ".join(
+      format(m.get(f"{metric}_{s}", float("nan")), fmt) for s in ("median", "p90", "max"))
+  lines = [f"{'held-out registration error':35s} {'rot [deg]':>22s} {'trans [m]':>22s}"
+           f" {'reproj [px]':>22s}   (median / p90 / worst)"]
   for (model, source, pose), m in sorted(rows.items(), key=lambda r: (r[0][0] != "untrained",
                                                                        r[0][1], r[0][2])):
-    lines.append(f"  {model:>9s} {source:>10s} {pose:>10s}        "
-                 f"{m.get('rot_deg_median', float('nan')):10.2f} "
-                 f"{m.get('trans_m_median', float('nan')):10.3f} "
-                 f"{m.get('reproj_px_median', float('nan')):12.2f}")
+    lines.append(f"  {model:>9s} {source:>10s} {pose:>10s}  {cell(m, 'rot_deg', '6.2f'):>22s} "
+                 f"{cell(m, 'trans_m', '6.3f'):>22s} {cell(m, 'reproj_px', '6.1f'):>22s}")
   return "\n".join(lines)
 
 

@@ -12,7 +12,7 @@ import mix  # noqa: E402
 
 from drs_vpt_jax.models import drs_vpt  # noqa: E402
 
-VARIANTS = ["full", "synthetic"] + [f"full_{chip}" for chip in mix.TPU_RECIPES]
+VARIANTS = ["full", "synthetic", "synthetic_long"] + [f"full_{chip}" for chip in mix.TPU_RECIPES]
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
