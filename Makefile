@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 # torch extra from pulling a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install test test-fast train train-long demo demo-features bench clean
+.PHONY: install test test-fast train train-long demo demo-features bench device-check clean
 
 install: $(STAMP)
 
@@ -46,6 +46,10 @@ demo: $(STAMP)
 # The feature-metric refinement on a synthetic feature pyramid (out/align_demo).
 demo-features: $(STAMP)
 	$(PY) -m drs_vpt_jax.align.demo --out=out/align_demo
+
+# benchmarks/device_learn.sh's dry run on CPU, on the GPU image's package set (out/device_check).
+device-check: $(STAMP)
+	bash benchmarks/device_check.sh
 
 bench: $(STAMP)
 	$(PY) benchmarks/align.py

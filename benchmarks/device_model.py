@@ -100,16 +100,20 @@ def main():
             "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
             "preset": args.preset, "inputs": "4 views 392x518, batch 1, bf16 compute",
             "voxels": int(scan["size_0"][0]), "point_tokens": base.num_point_tokens}
+  emit = lambda part, d: print(json.dumps({"part": part} | d), flush=True)  # a run cut short
+  emit("setup", result)                                                     # keeps each part
   for impl in ("auto", "xla"):
     config = base.with_attention(impl)
     try:
-      result |= run(config)
-      result["attention"] = impl
+      result |= run(config) | {"attention": impl}
+      emit("forward_and_train_step", {k: result[k] for k in result if "_ms" in k or "_s" in k})
       break
     except Exception as e:  # noqa: BLE001 (cuDNN refuses some shapes/masks: fall back)
       result[f"attention_{impl}_error"] = f"{type(e).__name__}: {str(e)[:300]}"
+      emit(f"attention_{impl}_failed", {"error": result[f"attention_{impl}_error"]})
   if "forward_ms" in result and time.perf_counter() - started < 300:
     result |= registrar(config)
+    emit("registrar", {k: v for k, v in result.items() if k.startswith("registrar")})
   stats = jax.devices()[0].memory_stats() or {}
   result["peak_memory_gib"] = stats.get("peak_bytes_in_use", 0) / 2**30
   f = flops(base)

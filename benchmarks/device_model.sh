@@ -7,4 +7,4 @@ cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 python3 -c "import jax; print('devices:', jax.devices())"
-timeout 470 python3 benchmarks/device_model.py --reps 5 "$@"
+timeout "${DEVICE_MODEL_TIMEOUT:-470}" python3 benchmarks/device_model.py --reps 5 "$@"

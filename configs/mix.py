@@ -49,6 +49,9 @@ def _base() -> ml_collections.ConfigDict:
                  # FLOP/s and MFU in the logs: counting costs one more trace of the model
                  # before the first step (about 10 s for the tiny preset on a CPU).
                  count_flops=True,
+                 # Wall-clock seconds of training (from the first step) after which the run
+                 # ends as at its last step (evaluation, checkpoint, pictures); None: no limit.
+                 time_limit_s=config_dict.placeholder(float),
                  gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0))
   return c
 

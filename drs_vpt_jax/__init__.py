@@ -4,7 +4,10 @@
 that `import drs_vpt_jax` stays light.
 """
 
+from drs_vpt_jax.utils import strict as _strict
+
 __version__ = "0.1.0"
+_strict.install()
 
 
 def __getattr__(name: str):

@@ -13,6 +13,7 @@ Every `log_every` steps: each loss term, grad norm, learning rate, steps/s, exam
 files and a progress line. Every `eval.every` steps and at the end: registration errors on the
 held-out sources, of the raw scan-pose head and after each pyramid level. Checkpoints (state +
 data iterator + config) every `checkpoint_every` steps; a restarted run resumes by itself.
+`train.time_limit_s` ends a run after that much training time as if at its last step.
 """
 
 from __future__ import annotations
@@ -392,6 +393,7 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   config_json = json.loads(cfg.to_json())
   flops, bad_in_a_row, last_eval = None, 0, {}
   progress = Progress(int(state["step"]), cfg.train.steps)
+  limit, last = cfg.train.get("time_limit_s") or float("inf"), cfg.train.steps
   for step in range(int(state["step"]), cfg.train.steps):
     batch = parallel.global_batch(next(data_iter), mesh)
     if flops is None:
@@ -399,26 +401,32 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
       flops = step_flops(model_config, state, batch, loss_config) if (
           cfg.train.count_flops) else 0.0
       progress.restart()
+      started = time.perf_counter()
     state, metrics = step_fn(state, batch)
     bad_in_a_row = 0 if bool(metrics["update_ok"]) else bad_in_a_row + 1
     if bad_in_a_row >= cfg.train.nan_limit:
       raise FloatingPointError(f"{bad_in_a_row} non-finite steps in a row at step {step + 1}")
     done = step + 1
-    if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+    if time.perf_counter() - started > limit:  # this step is the last: evaluate and save it
+      print(f"train.time_limit_s={limit:g} reached at step {done}: stopping", flush=True)
+      last = done
+    if done % cfg.train.log_every == 0 or done == last:
       rate = progress.rate(done)
       scalars = {k: float(v) for k, v in metrics.items()} | throughput(rate, cfg, flops)
       writer.write(done, scalars)
       print(progress.line(done, f"loss {scalars['loss']:.4f}  reproj {scalars['reproj']:.3f}  "
                           f"rot {scalars['rot']:.3f}  grad {scalars['grad_norm']:.2f}  "
                           f"lr {scalars['lr']:.2e}", rate), flush=True)
-    if evals and (done % cfg.eval.every == 0 or done == cfg.train.steps):
+    if evals and (done % cfg.eval.every == 0 or done == last):
       last_eval = evaluate(eval_fn, state["params"], evals)
       writer.write(done, last_eval)
       print(f"held-out registration at step {done}:\n{report(last_eval)}", flush=True)
-    if done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps:
+    if done % cfg.train.checkpoint_every == 0 or done == last:
       proxy = {"eval_loss_proxy": float(np.mean([v for k, v in last_eval.items()
                                                  if k.endswith("trans_m_median")] or [0.0]))}
       ckpt.save(done, state, data_iter, config_json, metrics=proxy)
+    if done == last:
+      break
   if evals and not last_eval:  # resumed at the last step: evaluate what was restored
     last_eval = evaluate(eval_fn, state["params"], evals)
   ckpt.close()

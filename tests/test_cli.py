@@ -16,11 +16,16 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     ("drs_vpt_jax.evaluate", "--config.protocol.scan_frame=\"sensor\""),
     ("drs_vpt_jax.align.demo", "--config.align.num_iters=5"),
 ])
-def test_help_lists_the_config_and_exits_0(module, field):
-  run = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True,
+@pytest.mark.parametrize("where", ["root", "elsewhere"])
+def test_help_lists_the_config_and_exits_0(module, field, where, tmp_path):
+  """From the repository root, and from any other folder: a relative config that is not
+  there is the project's (configs/), and the command says which file it used."""
+  run = subprocess.run([sys.executable, "-m", module, "--help"],
+                       cwd=ROOT if where == "root" else tmp_path, capture_output=True,
                        text=True, timeout=HANG_GUARD_S, env=dict(os.environ, JAX_PLATFORMS="cpu"))
   assert run.returncode == 0, run.stderr[-3000:]
   assert field in run.stdout and "Example:" in run.stdout and "--verbosity=0" in run.stdout
+  assert ("using " + os.path.join(ROOT, "configs") in run.stderr) == (where == "elsewhere")
 
 
 def test_help_with_a_missing_config_file_exits_2():
@@ -28,3 +33,4 @@ def test_help_with_a_missing_config_file_exits_2():
                        cwd=ROOT, capture_output=True, text=True, timeout=HANG_GUARD_S,
                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
   assert run.returncode == 2 and "no config file nowhere.py" in run.stderr
+  assert "nor in the project's" in run.stderr

@@ -21,11 +21,28 @@ def config_spec(argv: Sequence[str], default: str) -> str:
   return default
 
 
+PROJECT_CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__)))), "configs")  # the checkout's configs/ (an editable install)
+
+
+def resolve_config(spec: str) -> str:
+  """`path.py[:arg]` with a relative path that is not in the working directory looked up in
+  the project's configs/ folder (`configs/mix.py` or `mix.py`); unchanged if it is found here
+  or nowhere (load_config then names it)."""
+  path, colon, arg = spec.partition(":")
+  if os.path.isfile(path) or os.path.isabs(path):
+    return spec
+  rest = path[len("configs/"):] if path.startswith("configs/") else path
+  candidate = os.path.join(PROJECT_CONFIGS, rest)
+  return candidate + colon + arg if os.path.isfile(candidate) else spec
+
+
 def load_config(spec: str) -> Any:
   """`path.py[:arg]` -> get_config(arg) of that file, as ml_collections' config_flags loads it."""
-  path, _, arg = spec.partition(":")
+  path, _, arg = resolve_config(spec).partition(":")
   if not os.path.isfile(path):
-    raise FileNotFoundError(f"--config: no config file {path} (run from the repository root)")
+    raise FileNotFoundError(f"--config: no config file {path} in {os.getcwd()} nor in the "
+                            f"project's {PROJECT_CONFIGS}")
   module_spec = importlib.util.spec_from_file_location("_config_for_help", path)
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)
@@ -54,11 +71,31 @@ def config_help(doc: str, spec: str, flags_help: str, example: str) -> str:
           f"Example:\n  {example}\n")
 
 
+def _without_config(argv: Sequence[str]) -> list[str]:
+  """argv without its --config (either form); the config's field overrides stay."""
+  out, skip = [], False
+  for i, arg in enumerate(argv):
+    if skip:
+      skip = False
+    elif arg == "--config" and i + 1 < len(argv):
+      skip = True
+    elif not arg.startswith("--config="):
+      out.append(arg)
+  return out
+
+
 def run(main: Callable[[list[str]], Any], doc: str, default_config: str, flags_help: str,
         example: str) -> None:
   """absl's app.run(main), except that --help/-h prints `config_help` and exits 0 (absl's
   own --help exits 1 and does not show the config)."""
   argv = sys.argv[1:]
+  spec = config_spec(argv, default_config)
+  resolved = resolve_config(spec)
+  if resolved != spec:  # absl's config flag reads the path as given: hand it the one found
+    print(f"--config: {spec.partition(':')[0]} is not in {os.getcwd()}; using "
+          f"{resolved.partition(':')[0]}", file=sys.stderr)
+    sys.argv = [sys.argv[0], f"--config={resolved}"] + _without_config(argv)
+    argv = sys.argv[1:]
   if any(arg in HELP_FLAGS for arg in argv):
     try:
       print(config_help(doc, config_spec(argv, default_config), flags_help, example))
