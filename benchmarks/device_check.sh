@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 ROOT=$PWD
 CHECK=${DEVICE_CHECK_DIR:-$ROOT/out/device_check}
 PY=${PYTHON:-python3}
-CARRIED="grain==0.2.19 ml_collections==1.1.0 portpicker==1.6.0"
+CARRIED="grain==0.2.19 array-record==0.10.0 ml_collections==1.1.0 portpicker==1.6.0"
 GPU_PACKAGES="jax flax optax orbax-checkpoint chex numpy scipy pillow matplotlib
   opencv-python-headless h5py pandas pyarrow tensorboard absl-py tqdm etils cloudpickle
   protobuf msgpack pyyaml"

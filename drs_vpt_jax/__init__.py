@@ -4,9 +4,10 @@
 that `import drs_vpt_jax` stays light.
 """
 
-from drs_vpt_jax.utils import strict as _strict
+from drs_vpt_jax.utils import backends as _backends, strict as _strict
 
 __version__ = "0.1.0"
+_backends.skip_absent_tpu()  # before JAX starts its backends: no libtpu noise without a TPU
 _strict.install()
 
 

@@ -51,6 +51,7 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample
+from drs_vpt_jax.utils.paths import writable_folder
 
 if TYPE_CHECKING:  # imported where used: the learned mode does not load the classical code
   from drs_vpt_jax.align import classical_check
@@ -396,6 +397,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(attach_values(sys.argv[1:] if argv is None else argv))
   try:
+    writable_folder(args.out)  # before any work
     if args.mode == "classical":
       from drs_vpt_jax.align.classical_check import CheckConfig  # noqa: PLC0415
       rules = CheckConfig(min_frames=args.min_frames)  # checked before any work
@@ -414,7 +416,6 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (ValueError, BadSample, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "pose.json"), "w") as f:
     json.dump(record, f, indent=1)
   paths = write_pictures(args.out, result, T_ref)

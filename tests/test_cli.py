@@ -1,5 +1,6 @@
 """The config-file entry points' --help: every field of the config with its value, exit 0."""
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -34,3 +35,18 @@ def test_help_with_a_missing_config_file_exits_2():
                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
   assert run.returncode == 2 and "no config file nowhere.py" in run.stderr
   assert "nor in the project's" in run.stderr
+
+
+def test_no_libtpu_noise_without_a_tpu():
+  """With libtpu installed (this venv) and no TPU here, importing the package first keeps JAX
+  off the TPU platform: none of libtpu's start-up warnings, the CPU as the device."""
+  from drs_vpt_jax.utils import backends
+  if importlib.util.find_spec("libtpu") is None or backends._has_tpu_device():
+    pytest.skip("needs libtpu installed on a host without a TPU")
+  env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
+  run = subprocess.run([sys.executable, "-c", "import drs_vpt_jax, jax, os; "
+                        "print(jax.devices()[0].platform, os.environ['JAX_PLATFORMS'])"],
+                       capture_output=True, text=True, timeout=HANG_GUARD_S, env=env)
+  assert run.returncode == 0, run.stderr[-2000:]
+  assert run.stdout.split() == ["cpu", "cpu"]
+  assert "TPU_WORKER_HOSTNAMES" not in run.stderr and "INVALID_ARGUMENT" not in run.stderr

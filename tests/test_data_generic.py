@@ -77,3 +77,22 @@ def test_inputs_without_poses_and_bad_input(tmp_path):
     generic.read_inputs(str(tmp_path / "b"))
   with pytest.raises(BadSample, match="scene.json"):
     generic.read_inputs(str(tmp_path / "missing"))
+
+
+def test_root_like_every_other_source(tmp_path):
+  """`--source generic --root DIR`: DIR's own scene.json, or one sample per subfolder that
+  has one (sorted); a root with neither, or both arguments, is refused by name."""
+  from drs_vpt_jax.data.sources import make_source
+  for name in ("b", "a"):
+    _folder(str(tmp_path / "scenes" / name))
+  os.makedirs(tmp_path / "scenes" / "notes")
+  source = make_source({"kind": "generic", "root": str(tmp_path / "scenes")})
+  assert [os.path.basename(f) for f in source.folders] == ["a", "b"] and source[1].scene == "b"
+  one = make_source({"kind": "generic", "root": str(tmp_path / "scenes" / "a")})
+  assert len(one) == 1 and one[0].scene == "a"
+  with pytest.raises(ValueError, match="holds no scene.json"):
+    generic.GenericFolder(root=str(tmp_path / "scenes" / "notes"))
+  with pytest.raises(ValueError, match="either folders"):
+    generic.GenericFolder([str(tmp_path / "scenes" / "a")], root=str(tmp_path))
+  with pytest.raises(ValueError, match="is not a folder"):
+    generic.GenericFolder(root=str(tmp_path / "nowhere"))

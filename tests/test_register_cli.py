@@ -71,10 +71,19 @@ def _write_scan(path, points):
     ("no_weights", "needs --checkpoint"),
     ("missing_checkpoint", "no checkpoints"),
     ("missing_image", "missing file"),
+    ("out_is_a_file", "exists and is not a folder"),
+    ("out_under_a_file", "cannot write there"),
+    ("out_in_proc", "cannot write there"),
 ])
 def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, capsys, case,
-                                                    message):
+                                                    message, monkeypatch):
   kw = {"checkpoint": tiny_checkpoint}
+  out = tmp_path / "out"
+  if case.startswith("out_"):  # refused before any work: the registration is never run
+    monkeypatch.setattr(register, "run_learned", lambda *a: pytest.fail("ran the model"))
+    (tmp_path / "file").write_text("x")
+    out = {"out_is_a_file": tmp_path / "file", "out_under_a_file": tmp_path / "file" / "out",
+           "out_in_proc": "/proc/drs_vpt_out"}[case]
   if case == "empty":
     kw["scan"] = _write_scan(tmp_path / "empty.npy", np.zeros((0, 3)))
   elif case == "nan":
@@ -87,9 +96,9 @@ def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, c
     kw["checkpoint"] = str(tmp_path / "nowhere")
   elif case == "missing_image":
     kw["image"] = str(tmp_path / "nowhere.png")
-  assert register.main(_args(tmp_path / "out", **kw)) == 2
+  assert register.main(_args(out, **kw)) == 2
   assert message in capsys.readouterr().err
-  assert not os.path.exists(tmp_path / "out" / "pose.json")
+  assert not os.path.exists(os.path.join(out, "pose.json"))
 
 
 def test_non_finite_pose_is_never_written():

@@ -92,9 +92,24 @@ def read_inputs(folder: str) -> Inputs:
 
 
 class GenericFolder:
-  """Random-access source over folders of scene.json (one sample each)."""
+  """Random-access source over folders of scene.json (one sample each): `folders` named one by
+  one, or `root`, a folder of scene.json itself or one whose subfolders hold one each (sorted),
+  as the other readers take their dataset's root."""
 
-  def __init__(self, folders: list[str]):
+  def __init__(self, folders: list[str] | None = None, root: str | None = None):
+    if (folders is None) == (root is None):
+      raise ValueError(f"{DATASET}: give either folders (a list of scene.json folders) or root "
+                       "(a folder of them, or one scene.json folder)")
+    if root is not None:
+      if not os.path.isdir(root):
+        raise ValueError(f"{DATASET}: root {root} is not a folder")
+      if os.path.isfile(os.path.join(root, "scene.json")):
+        folders = [root]
+      else:
+        folders = sorted(os.path.join(root, d) for d in os.listdir(root)
+                         if os.path.isfile(os.path.join(root, d, "scene.json")))
+      if not folders:
+        raise ValueError(f"{DATASET}: root {root} holds no scene.json, nor do its subfolders")
     self.folders = list(folders)
 
   def __len__(self) -> int:

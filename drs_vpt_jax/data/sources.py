@@ -13,7 +13,7 @@
   sevenscenes    SevenScenes(root, scene, split) queries, or with num_views: CovisibleSets of
                  the split (training), covisibility cached next to the map cache
   twelvescenes   TwelveScenes(root, room, split), num_views as sevenscenes
-  generic        GenericFolder(folders)
+  generic        GenericFolder(folders) or GenericFolder(root): a folder of scene.json folders
   wai            Wai(root, scenes, num_views, threshold, depth_key, is_metric, ...): MapAnything's
                  WAI scene folders
   megadepth      MegaDepth(root, scenes, num_views, model, images, depths): SfM points, up to scale
