@@ -94,3 +94,20 @@ def test_bad_input_exits_nonzero(tmp_path, capsys):
   os.remove(os.path.join(root, "lidar", "01.pkl.gz"))
   assert inspect.main(["--source", "pandaset", "--root", str(tmp_path)]) == 1
   assert "item 1: pandaset: missing file" in capsys.readouterr().err
+
+
+def test_every_problem_is_reported(tmp_path, capsys):
+  """24 unreadable items (no poses, so no ground truth): the first 20 printed, the rest
+  counted with where the whole list is; summary.json holds all of them."""
+  for k in range(24):
+    test_data_generic._folder(str(tmp_path / "scenes" / f"s{k:02d}"), with_poses=False)
+  argv = ["--source", "generic", "--root", str(tmp_path / "scenes"), "--samples", "24"]
+  assert inspect.main(argv) == 1
+  err = capsys.readouterr().err
+  assert err.count("problem: ") == 20 and "4 more problems (24 in all)" in err
+  assert "rerun with --out" in err
+  assert inspect.main(argv + ["--out", str(tmp_path / "out")]) == 1
+  assert len(json.load(open(tmp_path / "out" / "summary.json"))["failures"]) == 24
+  (tmp_path / "file").write_text("x")
+  assert inspect.main(argv + ["--out", str(tmp_path / "file")]) == 2
+  assert "exists and is not a folder" in capsys.readouterr().err

@@ -29,6 +29,7 @@ from drs_vpt_jax import viz
 from drs_vpt_jax.data.sample import BadSample, Sample
 from drs_vpt_jax.data.sources import KINDS, make_source
 from drs_vpt_jax.data.transforms import in_view
+from drs_vpt_jax.utils.paths import writable_folder
 
 
 def shares_in_view(sample: Sample) -> list[float]:
@@ -110,8 +111,17 @@ def parser() -> argparse.ArgumentParser:
   return p
 
 
+MAX_PRINTED = 20  # problems printed; the rest are counted (all of them in summary.json)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(argv)
+  try:
+    if args.out:
+      writable_folder(args.out)  # before reading anything
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   try:
     spec = {"kind": args.source, **({"root": args.root} if args.root else {}),
             **parse_options(args.option)}
@@ -135,13 +145,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "summary.json"), "w") as f:
       json.dump(summary, f, indent=1)
-  problems = summary["failures"][:3]
+  problems = list(summary["failures"])
   if summary["read"] and summary["in_view"][0] < args.min_in_view:
     problems.append(f"median share of scan points in view {100 * summary['in_view'][0]:.2f}% < "
                     f"{100 * args.min_in_view:.2f}%: the ground truth does not put the scan "
                     "in front of the cameras (a convention or calibration problem?)")
-  for problem in problems:
+  for problem in problems[:MAX_PRINTED]:
     print(f"problem: {problem}", file=sys.stderr)
+  if len(problems) > MAX_PRINTED:
+    where = (os.path.join(args.out, "summary.json") + ' ("failures")' if args.out
+             else "rerun with --out DIR for the whole list in DIR/summary.json")
+    print(f"... {len(problems) - MAX_PRINTED} more problems ({len(problems)} in all): {where}",
+          file=sys.stderr)
   return 1 if problems else 0
 
 
