@@ -50,7 +50,7 @@ import numpy as np
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
-from drs_vpt_jax.data.sample import BadSample
+from drs_vpt_jax.data.sample import BadSample, intrinsics_problem
 from drs_vpt_jax.utils.paths import writable_folder
 
 if TYPE_CHECKING:  # imported where used: the learned mode does not load the classical code
@@ -123,7 +123,19 @@ def load_inputs(args):
     K = parse_intrinsics(args.intrinsics)
   else:
     raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
+  for path, image in zip(args.image, images):
+    check_intrinsics(K, image, path, args.calib[0] if args.calib else "--intrinsics")
   return np.stack(images), np.tile(K, (len(images), 1, 1)), scan, T_ref
+
+
+def check_intrinsics(K: np.ndarray, image: np.ndarray, image_name: str, calib_name: str) -> None:
+  """ValueError naming both inputs when K cannot belong to the image (sample.intrinsics_problem).
+  Non-finite or non-positive values are left to the solvers' own checks, which name each."""
+  if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+    return
+  if problem := intrinsics_problem(K, image.shape[:2]):
+    raise ValueError(f"--image {image_name} ({image.shape[1]} x {image.shape[0]}) and "
+                     f"{calib_name}: {problem}")
 
 
 def run_learned(args, images, intrinsics, scan) -> Result:
@@ -173,9 +185,13 @@ def classical_frames(args) -> tuple[list, list]:
       raise ValueError("give --intrinsics fx,fy,cx,cy or --calib FILE")
     refs = [T for _, T in calibs]
     views = []
-    for (K, _), image, scan in zip(calibs, args.image, args.scan):
+    names = args.calib * (len(args.scan) // len(args.calib)) if args.calib else (
+        ["--intrinsics"] * len(args.scan))
+    for (K, _), image, scan, calib in zip(calibs, args.image, args.scan, names):
       points = read_scan(scan, "--scan", args.scan_columns)[0]  # the scan first, as learned mode
-      views.append((read_image(image, "--image"), K, points))
+      pixels = read_image(image, "--image")
+      check_intrinsics(K, pixels, image, calib)
+      views.append((pixels, K, points))
   if guess is None and any(T is None for T in refs):
     raise ValueError("--mode classical refines a nearby initial guess: give --calib or "
                      "--init-pose")

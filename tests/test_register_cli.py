@@ -74,11 +74,22 @@ def _write_scan(path, points):
     ("out_is_a_file", "exists and is not a folder"),
     ("out_under_a_file", "cannot write there"),
     ("out_in_proc", "cannot write there"),
+    ("halved_image", "621 x 188) and"),
+    ("halved_image_classical", "621 x 188) and"),
+    ("cropped_image", "calibration is for another image size"),
 ])
 def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, capsys, case,
                                                     message, monkeypatch):
   kw = {"checkpoint": tiny_checkpoint}
   out = tmp_path / "out"
+  if case.endswith("_image") or case == "halved_image_classical":  # the full-size P2
+    image = Image.open(FRAME["image"])
+    image = (image.resize((621, 188)) if case.startswith("halved")
+             else image.crop((0, 0, 700, 375)))
+    if case.endswith("classical"):
+      kw = {"mode": "classical", "min_frames": 1}
+    image.save(tmp_path / "small.png")
+    kw["image"] = str(tmp_path / "small.png")
   if case.startswith("out_"):  # refused before any work: the registration is never run
     monkeypatch.setattr(register, "run_learned", lambda *a: pytest.fail("ran the model"))
     (tmp_path / "file").write_text("x")

@@ -73,6 +73,30 @@ def _rigid(T: np.ndarray, atol: float = 1e-3) -> bool:
               and np.all(np.linalg.det(R) > 0) and np.allclose(T[..., 3, :], bottom))
 
 
+# A principal point further than this share of the image size from its centre (or outside the
+# image) belongs to another image size: a resized or cropped image with the full-size
+# calibration (a KITTI frame halved to 621 x 188 with its P2 puts it 300 px, 48 %, off).
+MAX_PRINCIPAL_OFFSET = 0.3
+
+
+def intrinsics_problem(K: np.ndarray, image_hw: tuple[int, int]) -> str | None:
+  """What makes pinhole K [3, 3] impossible for an image of image_hw, or None."""
+  K = np.asarray(K, np.float64)
+  h, w = image_hw
+  if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+    return f"intrinsics must be a finite 3 x 3 matrix, got {K.shape}"
+  fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+  if fx <= 0 or fy <= 0:
+    return f"focal lengths must be positive, got fx = {fx:g}, fy = {fy:g}"
+  off = max(abs(cx - (w - 1) / 2) / w, abs(cy - (h - 1) / 2) / h)
+  if not (0 <= cx <= w - 1 and 0 <= cy <= h - 1) or off > MAX_PRINCIPAL_OFFSET:
+    return (f"the principal point ({cx:.1f}, {cy:.1f}) is {'outside' if off > 0.5 else 'far from the centre of'} "
+            f"an image of {w} x {h} ({100 * off:.0f} % of its size off centre, at most "
+            f"{100 * MAX_PRINCIPAL_OFFSET:.0f} %): the calibration is for another image size "
+            "(resized or cropped?)")
+  return None
+
+
 def validate(s: Sample) -> Sample:
   """The sample itself, or BadSample saying what is wrong with it."""
   def bad(what):
@@ -89,6 +113,9 @@ def validate(s: Sample) -> Sample:
     bad(f"intrinsics must be finite [V, 3, 3], got {s.intrinsics.shape}")
   if np.any(s.intrinsics[:, 0, 0] <= 0) or np.any(s.intrinsics[:, 1, 1] <= 0):
     bad("non-positive focal length")
+  for k, K in enumerate(s.intrinsics):
+    if problem := intrinsics_problem(K, (h, w)):
+      bad(f"view {k}: {problem}")
   if s.T_cam0_cami.shape != (v, 4, 4) or not _rigid(s.T_cam0_cami):
     bad("T_cam0_cami must be rigid [V, 4, 4]")
   if not np.allclose(s.T_cam0_cami[0], np.eye(4), atol=1e-5):
