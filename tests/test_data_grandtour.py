@@ -153,3 +153,30 @@ def test_bad_input_names_the_problem(tmp_path):
   os.remove(os.path.join(tmp_path, MISSION, "images", "hdr_front", "000001.jpeg"))
   with pytest.raises(BadSample, match="missing file .*000001.jpeg"):
     GrandTour(str(tmp_path))[1]
+
+
+def test_release_without_a_tf_group_uses_each_groups_transform_against_box_base(tmp_path):
+  """The layout of the maintainers' exploration notebook (missions 2024-10-01-11-29-55 and
+  2024-11-02-17-18-32): no tf group at the mission root, only dlio_tf and cpt7_ie_*_tf; each
+  sensor group carries `transform` with base_frame_id box_base and w, x, y, z quaternion keys."""
+  data = _write(tmp_path)
+  g = zarr.open_group(data, mode="r+")
+  for name, T_base_sensor in (("hdr_front", T_BASE_CAM),
+                              ("hesai_points_undistorted", T_BASE_LIDAR)):
+    M = np.linalg.inv(np.linalg.inv(T_BASE_BOXBASE) @ T_base_sensor)  # T_sensor_boxbase
+    x, y, z, w = Rotation.from_matrix(M[:3, :3]).as_quat()
+    g[name].attrs["transform"] = {"base_frame_id": "box_base",
+                                  "child_frame_id": g[name].attrs["frame_id"],
+                                  "translation": dict(zip("xyz", M[:3, 3].tolist())),
+                                  "rotation": {"w": w, "x": x, "y": y, "z": z}}
+  del g["tf"]
+  for name in ("dlio_tf", "cpt7_ie_tc_tf"):
+    g.create_group(name)
+  for odometry in (None, "anymal_state_odometry"):
+    s = GrandTour(str(tmp_path), odometry=odometry)[0]
+    p, blob, projected = _blob_and_projection(s)
+    # The fixture's robot only translates along x (box_base is base rolled about x): the
+    # motion is the same in either frame, so the point lands where the tf table put it.
+    np.testing.assert_allclose(p, [0.3, 0.0, 5.0 + (SPEED * 0.02 if odometry is None else 0)],
+                               atol=1e-5)
+    assert np.abs(blob - projected).max() <= 1.5

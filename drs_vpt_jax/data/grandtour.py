@@ -8,6 +8,8 @@ nearest in time, the scan in the LiDAR's frame.
                   distortion_model), at the top level or under "camera_info"
         tf/       attrs["tf"][frame] = {base_frame_id, translation, rotation (x y z w)}; a
                   sensor group's own attrs["transform"] stands in where the table lacks it
+                  (some releases have no tf group: their groups' transforms are against
+                  box_base, which then stands for the base, T_frame_base)
         anymal_state_odometry/  timestamp, pose_pos [N, 3], pose_orien [N, 4] (x y z w)
     ROOT/<mission>/images/<camera>/<row:06d>.jpeg
 
@@ -54,8 +56,14 @@ def _T(translation: dict, rotation: dict) -> np.ndarray:
 
 
 def T_frame_base(tf: dict, frame: str) -> np.ndarray:
-  """[4, 4] mapping points in the robot's base frame into `frame` (module docstring)."""
-  if frame == "base":
+  """[4, 4] mapping points in the robot's base frame into `frame` (module docstring).
+
+  A release without a tf table (only dlio_tf and cpt7_ie_*_tf at the mission root) gives each
+  sensor group's transform against box_base and no box_base entry: box_base then stands for
+  the base. That is exact for the static extrinsic (it cancels between camera and LiDAR) and,
+  with odometry, applies the robot's motion between the scan and the image in the box frame
+  instead (an error of that motion's rotation, under 50 ms of it, times box_base's offset)."""
+  if frame == "base" or (frame == "box_base" and frame not in tf):
     return np.eye(4)
   if frame not in tf:
     raise BadSample(f"{DATASET}: frame {frame!r} is not in the tf table ({sorted(tf)})")
