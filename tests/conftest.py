@@ -33,6 +33,38 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 
+# The real frames (../shared/realdata beside the checkout; its README says what they are):
+# CI has them, a user's clone may not, and the tests that read them then skip, naming the
+# folder. DRS_VPT_JAX_REALDATA points elsewhere (a missing folder: those tests skip).
+REALDATA = os.path.abspath(os.environ.get(
+    "DRS_VPT_JAX_REALDATA", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
+                                         "realdata")))
+
+
+def realdata(*parts: str) -> str:
+  """The path of a shared real-data folder or file (it may be missing)."""
+  return os.path.join(REALDATA, *parts)
+
+
+def _missing(path: str) -> str:
+  return (f"the shared real data is missing: {path} (../shared/realdata beside the checkout, "
+          "or DRS_VPT_JAX_REALDATA; CI has it)")
+
+
+def needs_realdata(*parts: str):
+  """A skipif mark for tests that read `realdata(*parts)`."""
+  path = realdata(*parts)
+  return pytest.mark.skipif(not os.path.exists(path), reason=_missing(path))
+
+
+def require_realdata(*parts: str) -> str:
+  """`realdata(*parts)`, or skip the calling test (or fixture) naming what is missing."""
+  path = realdata(*parts)
+  if not os.path.exists(path):
+    pytest.skip(_missing(path))
+  return path
+
+
 # The hang guard of every test that waits on a subprocess: an hour. The longest such wait
 # (the killed-run test's first training run) takes about 1 minute on a quiet 2-core machine
 # and about 3 at load 5; only a hang comes near an hour, and then the guard names what hung.

@@ -11,8 +11,9 @@ import pytest
 from drs_vpt_jax import geometry as geo, viz
 from drs_vpt_jax.align import calibrate, classical
 from drs_vpt_jax.data import kitti
+from conftest import realdata, require_realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
+REAL = realdata("kitti_object")
 
 
 def _errors(T, T_true):
@@ -251,8 +252,7 @@ TRIALS_PER_FRAME = 4
 def kitti_trials():
   """(initial, final) (rotation deg, translation m) errors for 4 seeded perturbations per frame
   (1-2 deg about a random axis, 10-20 cm along a random direction) of the true T_cam_scan."""
-  if not os.path.isdir(REAL):
-    pytest.skip(f"real KITTI frames not found at {REAL}")
+  require_realdata("kitti_object")
   source = kitti.KittiObject(REAL)
   rows = []
   for f in range(len(source)):

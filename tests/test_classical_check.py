@@ -35,10 +35,8 @@ def test_frames_whose_halves_disagree_are_rejected():
 
   from drs_vpt_jax.align import calibrate, classical, classical_check
   from drs_vpt_jax.data import kitti
-  real = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata")
-  if not os.path.isdir(real):
-    import pytest
-    pytest.skip(f"real KITTI frames not found at {real}")
+  from conftest import require_realdata
+  real = os.path.dirname(require_realdata("kitti_object_more"))
   samples = [kitti.KittiObject(os.path.join(real, "kitti_object_more"))[i] for i in range(3)]
   samples.append(kitti.KittiObject(os.path.join(real, "kitti_object"))[1])
   D = classical.rotation(np.deg2rad([0.9, -1.0, 0.0]))  # the shared error of the guess

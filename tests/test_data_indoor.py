@@ -14,9 +14,9 @@ from drs_vpt_jax.data.depth_maps import MapConfig, VoxelMap, back_project, warp_
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sevenscenes import SevenScenes
 from drs_vpt_jax.data.twelvescenes import TwelveScenes
+from conftest import realdata, require_realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata",
-                    "7scenes_redkitchen")
+REAL = realdata("7scenes_redkitchen")
 
 
 def _link_frames(scene, seq, frames):
@@ -29,7 +29,7 @@ def _link_frames(scene, seq, frames):
 
 def write_kitchen(root) -> str:
   """Official layout: frames 150-179 as seq-01 (train), 180-199 as seq-02 (test)."""
-  assert os.path.isdir(REAL), f"the real 7-Scenes frames are missing: {REAL}"
+  require_realdata("7scenes_redkitchen")
   scene = os.path.join(root, "redkitchen")
   _link_frames(scene, "seq-01", range(150, 180))
   _link_frames(scene, "seq-02", range(180, 200))

@@ -21,8 +21,9 @@ import test_data_wai
 import test_data_wildrgbd
 from drs_vpt_jax.data import inspect
 from drs_vpt_jax.data.sources import KINDS
+from conftest import needs_realdata, realdata, require_realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata")
+REAL = realdata()
 
 
 def _spires(root):
@@ -32,7 +33,7 @@ def _spires(root):
 
 # kind -> writer(root) -> (the reader's root, --option values)
 WRITERS = {
-    "kitti_object": lambda root: (os.path.join(REAL, "kitti_object"), []),
+    "kitti_object": lambda root: (require_realdata("kitti_object"), []),
     "kitti_raw": lambda root: (test_data_kitti.write_raw_day(root), []),
     "kitti_odometry": lambda root: (test_data_kitti._odometry_fixture(str(root)) and str(root),
                                     ['sequences=["00"]']),
@@ -79,12 +80,16 @@ def test_inspect_reads_each_kind_and_finds_the_scan_in_view(kind, tmp_path, caps
   assert f"{kind}: {summary['items']} items" in capsys.readouterr().out
 
 
+@needs_realdata("kitti_object")
+@needs_realdata("kitti_object_more")
 def test_real_kitti_frames_of_both_folders():
   for folder in ("kitti_object", "kitti_object_more"):
     argv = ["--source", "kitti_object", "--root", os.path.join(REAL, folder)]
     assert inspect.main(argv) == 0
 
 
+@needs_realdata("kitti_object")
+@needs_realdata("kitti_object_more")
 def test_bad_input_exits_nonzero(tmp_path, capsys):
   assert inspect.main(["--source", "pandaset", "--root", str(tmp_path / "none")]) == 2
   assert "cannot build the pandaset source" in capsys.readouterr().err

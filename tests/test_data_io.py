@@ -10,8 +10,10 @@ import pytest
 from drs_vpt_jax import register
 from drs_vpt_jax.data.io import read_scan
 from drs_vpt_jax.data.sample import BadSample
+from conftest import needs_realdata, realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata")
+REAL = realdata()
+KITTI = needs_realdata("kitti_object")
 KITTI_SWEEPS = sorted(glob.glob(os.path.join(REAL, "kitti_object*", "training", "velodyne",
                                              "*.bin")))
 
@@ -28,6 +30,7 @@ def _nuscenes_sweep(tmp_path, name: str) -> tuple[str, np.ndarray]:
   return path, rows
 
 
+@KITTI
 def test_real_kitti_sweeps_read_as_four_columns():
   assert len(KITTI_SWEEPS) == 6, "../shared/realdata is missing"
   for path in KITTI_SWEEPS:
@@ -37,6 +40,7 @@ def test_real_kitti_sweeps_read_as_four_columns():
     np.testing.assert_array_equal(intensity, raw[:, 3])
 
 
+@KITTI
 def test_nuscenes_pcd_bin_is_read_as_five_columns_by_its_name(tmp_path):
   path, rows = _nuscenes_sweep(tmp_path, "n015-2018-07-24__LIDAR_TOP__1532402927647951.pcd.bin")
   points, intensity = read_scan(path)
@@ -44,6 +48,7 @@ def test_nuscenes_pcd_bin_is_read_as_five_columns_by_its_name(tmp_path):
   np.testing.assert_array_equal(intensity, rows[:, 3])
 
 
+@KITTI
 def test_five_columns_read_as_four_are_refused_and_read_when_told(tmp_path):
   path, rows = _nuscenes_sweep(tmp_path, "sweep.bin")
   with pytest.raises(BadSample, match=r"read as 4 float32 columns \(x y z intensity \(KITTI"
@@ -53,6 +58,7 @@ def test_five_columns_read_as_four_are_refused_and_read_when_told(tmp_path):
   np.testing.assert_array_equal(points, rows[:, :3])
 
 
+@KITTI
 def test_kitti_sweep_read_as_five_columns_is_refused(tmp_path):
   raw = np.fromfile(KITTI_SWEEPS[0], np.float32)
   path = str(tmp_path / "kitti.bin")
@@ -61,6 +67,7 @@ def test_kitti_sweep_read_as_five_columns_is_refused(tmp_path):
     read_scan(path, columns=5)
 
 
+@KITTI
 def test_register_cli_takes_scan_columns(tmp_path, capsys):
   path, rows = _nuscenes_sweep(tmp_path, "sweep.bin")
   argv = ["--scan", path, "--image", "x.png", "--intrinsics=700,700,600,180", "--out", "o"]

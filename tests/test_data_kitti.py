@@ -9,9 +9,10 @@ import pytest
 
 from drs_vpt_jax.data import kitti
 from drs_vpt_jax.data.sample import BadSample
+from conftest import needs_realdata, realdata, require_realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object")
-MORE = os.path.join(os.path.dirname(REAL), "kitti_object_more")
+REAL, MORE = realdata("kitti_object"), realdata("kitti_object_more")
+pytestmark = [needs_realdata("kitti_object"), needs_realdata("kitti_object_more")]
 DRIVE = "2011_09_26_drive_0001_sync"
 
 
@@ -43,6 +44,7 @@ def test_real_frames_project_15_to_18_percent(object_source):
 
 def _odometry_fixture(root):
   """Sequence 00 in the odometry layout, from the real frames (Tr = R0_rect Tr_velo_to_cam)."""
+  require_realdata("kitti_object")
   base = os.path.join(root, "sequences", "00")
   for d in ("image_2", "image_3", "velodyne"):
     os.makedirs(os.path.join(base, d))
@@ -122,6 +124,7 @@ def write_raw_day(root) -> str:
   """A raw-release day in its layout (calib_cam_to_cam.txt, calib_velo_to_cam.txt with their
   calib_time lines, DRIVE/{image_02,velodyne_points}/data/NNNNNNNNNN.*) from the three
   kitti_object_more frames, which share the day's calibration. Returns the day's folder."""
+  require_realdata("kitti_object_more")
   day = os.path.join(root, "2011_09_26")
   for sub in ("image_02", "velodyne_points"):
     os.makedirs(os.path.join(day, DRIVE, sub, "data"))

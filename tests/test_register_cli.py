@@ -8,9 +8,10 @@ import pytest
 from PIL import Image
 
 from drs_vpt_jax import register
+from conftest import needs_realdata, realdata  # noqa: E402
 
-REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "realdata", "kitti_object",
-                    "training")
+REAL = realdata("kitti_object", "training")
+pytestmark = needs_realdata("kitti_object")  # every test but one reads its frames
 FRAME = {"scan": os.path.join(REAL, "velodyne", "000001.bin"),
          "image": os.path.join(REAL, "image_2", "000001.png"),
          "calib": os.path.join(REAL, "calib", "000001.txt")}
