@@ -122,3 +122,24 @@ def test_blocked_accumulation_equals_one_pass():
     got = _accumulate(T, P, level, K, align.AlignConfig(chunk_size=chunk))
     for a, b in zip(got, one):
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-6)
+
+
+def test_normalized_reductions_equal_the_normalized_rows_float64():
+  """The solver's normal equations of unit features from the raw rows' ten dot products
+  equal those of the explicitly normalised rows (maps and points of varying norm)."""
+  with jax.enable_x64(True):
+    T, P, fp, wp, fi, wi, K = _level_problem(jnp.float64, seed=2)
+    fi = fi * (1.5 + jnp.sin(jnp.arange(fi.shape[1]) / 7.0))[None, :, None]
+    fp = fp * 3.0
+    kernel = align.RobustKernel("cauchy", 0.1)
+    raw = _linearize(T, P, fp, wp, fi, wi, K)
+    unit = jax.jit(functools.partial(align.linearize, normalize=True))(T, P, fp, wp, fi, wi, K)
+    dots = jax.jit(align.residuals.normalized_reductions)(raw, fp)
+    for x, y in zip(dots, align.residuals.reductions(unit)):
+      np.testing.assert_allclose(np.asarray(x)[np.asarray(raw.valid)],
+                                 np.asarray(y)[np.asarray(raw.valid)], rtol=1e-9, atol=1e-12)
+    a = align.normal_equations(raw, kernel, dots)
+    b = align.normal_equations(unit, kernel)
+    for name in ("H", "g", "cost"):
+      np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)),
+                                 rtol=1e-9, atol=1e-12)

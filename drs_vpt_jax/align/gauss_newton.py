@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import fused
-from drs_vpt_jax.align.residuals import NormalEquations, linearize, normal_equations
+from drs_vpt_jax.align.residuals import (NormalEquations, linearize, normal_equations,
+                                         normalized_reductions)
 from drs_vpt_jax.align.robust import RobustKernel
 from drs_vpt_jax.align.solver import damped_step
 from drs_vpt_jax.utils.platform import by_platform
@@ -120,10 +121,13 @@ def _blocked_normal_equations(T: Array, points: Array, level: PyramidLevel, K: A
 def _summed_blocks(T: Array, points: Array, level: PyramidLevel, K: Array, chunk: int,
                    config: AlignConfig) -> NormalEquations:
   def system(p, f, w):
+    # Normalised features by their reductions from the raw rows (residuals.normalized_
+    # reductions): the same system as linearize(normalize=True), at a fraction of the cost
+    # of a training step's unrolled backward through the normalised [N, D] rows (RESULTS.md).
     lin = linearize(T, p, f, w, level.image_features, level.image_weights, K,
-                    border=config.border, min_depth=config.min_depth,
-                    normalize=config.normalize_features)
-    return normal_equations(lin, config.robust)
+                    border=config.border, min_depth=config.min_depth)
+    dots = normalized_reductions(lin, f) if config.normalize_features else None
+    return normal_equations(lin, config.robust, dots)
 
   if chunk == points.shape[0]:
     return system(points, level.point_features, level.point_weights)

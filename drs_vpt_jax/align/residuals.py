@@ -110,17 +110,53 @@ class NormalEquations(NamedTuple):
   num_valid: Array  # [] int32, points that contributed
 
 
-def normal_equations(lin: Linearization, robust: RobustKernel) -> NormalEquations:
+def _dot(a: Array, b: Array) -> Array:
+  return jnp.einsum("nd,nd->n", a, b, precision=HIGHEST)
+
+
+Reductions = tuple[Array, Array, Array, Array, Array, Array]  # |r|^2, gu.gu, gu.gv, gv.gv, gu.r, gv.r
+
+
+def reductions(lin: Linearization) -> Reductions:
+  """The six per-point D-reductions [N] of a linearization's residual and feature gradient."""
+  gu, gv = lin.feature_grad
+  r = lin.residual
+  return _dot(r, r), _dot(gu, gu), _dot(gu, gv), _dot(gv, gv), _dot(gu, r), _dot(gv, r)
+
+
+def normalized_reductions(lin: Linearization, point_features: Array) -> Reductions:
+  """`reductions` of `linearize(..., normalize=True)` from the raw linearization (residual
+  f - s, gradients a, b of s) without building the normalised rows: ten dot products of f, s,
+  a, b (the fused kernel's algebra, kernels/normal_equations.cc). With inv = 1 / max(|s|, eps),
+  q = |s|^2 inv^2, s^.a = (s.a) inv and f^.s^ = (f.s) inv / max(|f|, eps):
+  |r|^2 = |f^|^2 - 2 f^.s^ + q, gu.gu = inv^2 (a.a - (s^.a)^2 (2 - q)),
+  gu.r = inv (a.f^ - (s^.a) f^.s^ - (s^.a)(1 - q)), and likewise for v."""
+  f = point_features
+  s = f - lin.residual
+  a, b = lin.feature_grad
+  ff, fs, ss = _dot(f, f), _dot(f, s), _dot(s, s)
+  inv = jax.lax.rsqrt(jnp.maximum(ss, NORM_EPS**2))
+  finv = jax.lax.rsqrt(jnp.maximum(ff, NORM_EPS**2))
+  q = ss * inv * inv
+  sa, sb, fs_u = _dot(s, a) * inv, _dot(s, b) * inv, fs * inv * finv
+  inv2, two_q = inv * inv, 2.0 - q
+  return (ff * finv * finv - 2.0 * fs_u + q,
+          inv2 * (_dot(a, a) - sa * sa * two_q), inv2 * (_dot(a, b) - sa * sb * two_q),
+          inv2 * (_dot(b, b) - sb * sb * two_q),
+          inv * (_dot(a, f) * finv - sa * fs_u - sa * (1.0 - q)),
+          inv * (_dot(b, f) * finv - sb * fs_u - sb * (1.0 - q)))
+
+
+def normal_equations(lin: Linearization, robust: RobustKernel,
+                     dots: Reductions | None = None) -> NormalEquations:
   """Iteratively reweighted Gauss-Newton system with W = w_conf * rho'(|r|^2).
 
   Per point J^T J = A^T (G^T G) A and J^T r = -A^T G^T r, with G = [g_u, g_v] (D x 2) and
   A = du/dxi (2 x 6). The D-reductions are dot products over the minor axis (batched
-  einsums of N tiny matrices lower to N small matmuls on CPU, measured 2-3x slower).
+  einsums of N tiny matrices lower to N small matmuls on CPU, measured 2-3x slower);
+  `dots` gives them instead (`normalized_reductions`).
   """
-  dot = lambda a, b: jnp.einsum("nd,nd->n", a, b, precision=HIGHEST)
-  gu, gv = lin.feature_grad
-  r = lin.residual
-  sq, guu, guv, gvv, bu, bv = dot(r, r), dot(gu, gu), dot(gu, gv), dot(gv, gv), dot(gu, r), dot(gv, r)
+  sq, guu, guv, gvv, bu, bv = reductions(lin) if dots is None else dots
   A = lin.uv_jacobian
   ok = (lin.valid & jnp.isfinite(sq + guu + gvv + guv + bu + bv)
         & jnp.isfinite(jnp.sum(A, (1, 2))))
