@@ -63,7 +63,9 @@ def main():
     maps = level_pixel_maps((hw[0] // PATCH, hw[1] // PATCH), len(out.pyramids.image_features))
     costs = []
     for level, pixel_map in enumerate(maps):
-      lv = PyramidLevel(*(x[level] for x in out.pyramids))
+      pyr = out.pyramids
+      lv = PyramidLevel(pyr.point_features[level], pyr.point_weights[level],
+                        pyr.image_features[level], pyr.image_weights[level])
       K = geo.map_intrinsics(b["intrinsics"][:, 0], *pixel_map)
 
       def element(T, points, lvl, K):

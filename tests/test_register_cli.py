@@ -75,6 +75,8 @@ def _write_scan(path, points):
     ("out_is_a_file", "exists and is not a folder"),
     ("out_under_a_file", "cannot write there"),
     ("out_in_proc", "cannot write there"),
+    ("calib_fx_zero", "P2: a projection matrix needs a finite K with fx, fy > 0"),
+    ("calib_binary", "is not a text file of 'KEY: values' lines"),
     ("halved_image", "621 x 188) and"),
     ("halved_image_classical", "621 x 188) and"),
     ("cropped_image", "calibration is for another image size"),
@@ -91,6 +93,14 @@ def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, c
       kw = {"mode": "classical", "min_frames": 1}
     image.save(tmp_path / "small.png")
     kw["image"] = str(tmp_path / "small.png")
+  if case == "calib_fx_zero":
+    lines = open(FRAME["calib"]).read().splitlines()
+    lines = [line.replace(line.split()[1], "0", 1) if line.startswith("P2:") else line
+             for line in lines]
+    (tmp_path / "calib.txt").write_text("\n".join(lines) + "\n")
+    kw["calib"] = str(tmp_path / "calib.txt")
+  elif case == "calib_binary":
+    kw["calib"] = FRAME["image"]
   if case.startswith("out_"):  # refused before any work: the registration is never run
     monkeypatch.setattr(register, "run_learned", lambda *a: pytest.fail("ran the model"))
     (tmp_path / "file").write_text("x")

@@ -238,7 +238,13 @@ def read_key_values(path: str, dataset: str, text_keys: tuple[str, ...] = ()
   """'KEY: v1 v2 ...' lines (KITTI calib files) -> {KEY: float64 values}; `text_keys` (e.g. the
   raw release's calib_time) are skipped."""
   out = {}
-  for line in open(need(path, dataset)):
+  try:
+    with open(need(path, dataset), encoding="utf-8") as f:
+      lines = f.readlines()
+  except UnicodeDecodeError:
+    raise BadSample(f"{dataset}: {path} is not a text file of 'KEY: values' lines (a binary "
+                    "file given as a calibration?)") from None
+  for line in lines:
     if ":" not in line:
       continue
     key, values = line.split(":", 1)

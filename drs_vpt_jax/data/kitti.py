@@ -31,9 +31,13 @@ from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
 DATASET = "kitti"
 
 
-def rectified_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """(K [3, 3], T_camc_cam0 [4, 4]) of a rectified 3x4 projection matrix."""
+def rectified_camera(P: np.ndarray, name: str = "P") -> tuple[np.ndarray, np.ndarray]:
+  """(K [3, 3], T_camc_cam0 [4, 4]) of a rectified 3x4 projection matrix (`name` in errors)."""
   K = P[:, :3]
+  if not (np.all(np.isfinite(P)) and K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1):
+    raise BadSample(f"{DATASET}: {name}: a projection matrix needs a finite K with fx, fy > 0 "
+                    f"and K[2, 2] = 1, got fx = {K[0, 0]:g}, fy = {K[1, 1]:g}, "
+                    f"K[2, 2] = {K[2, 2]:g}")
   T = np.eye(4)
   T[:3, 3] = np.linalg.solve(K, P[:, 3])
   return K, T
@@ -56,10 +60,10 @@ def _calib(path: str, keys: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]
   return out
 
 
-def _object_calibration(P: np.ndarray, R0_rect: np.ndarray, Tr_velo_to_cam: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def _object_calibration(P: np.ndarray, R0_rect: np.ndarray, Tr_velo_to_cam: np.ndarray,
+                        name: str = "P") -> tuple[np.ndarray, np.ndarray]:
   """(K, T_cam_scan) of camera P from the object (and raw) layout's three matrices."""
-  K, T_camc_cam0 = rectified_camera(P)
+  K, T_camc_cam0 = rectified_camera(P, name)
   return K, T_camc_cam0 @ _homogeneous(R0_rect) @ _homogeneous(Tr_velo_to_cam)
 
 
@@ -69,9 +73,10 @@ def read_calibration(path: str, camera: int = 2) -> tuple[np.ndarray, np.ndarray
   values = read_key_values(path, DATASET)
   if "Tr_velo_to_cam" in values:
     c = _calib(path, {f"P{camera}": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)})
-    return _object_calibration(c[f"P{camera}"], c["R0_rect"], c["Tr_velo_to_cam"])
+    return _object_calibration(c[f"P{camera}"], c["R0_rect"], c["Tr_velo_to_cam"],
+                               f"{path} P{camera}")
   c = _calib(path, {f"P{camera}": (3, 4), "Tr": (3, 4)})
-  K, T_camc_cam0 = rectified_camera(c[f"P{camera}"])
+  K, T_camc_cam0 = rectified_camera(c[f"P{camera}"], f"{path} P{camera}")
   return K, T_camc_cam0 @ _homogeneous(c["Tr"])
 
 
