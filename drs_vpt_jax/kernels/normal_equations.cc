@@ -97,6 +97,18 @@ struct Sums {
   }
 };
 
+// Channel c of the bilinear sample at (ax, ay) between the four taps (00, 10, 01, 11) and its
+// derivatives along u and v, as geometry.bilinear_sample.
+inline void Bilinear(const float* const tap[4], int64_t c, float ax, float ay, float* s,
+                     float* du, float* dv) {
+  const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
+  const float top = f00 + ax * (f10 - f00);
+  const float bottom = f01 + ax * (f11 - f01);
+  *s = top + ay * (bottom - top);
+  *du = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
+  *dv = bottom - top;
+}
+
 // |r|^2, g_u.g_u, g_u.g_v, g_v.g_v, g_u.r, g_v.r of the unit point feature f / |f| against
 // the normalised bilinear sample s^ = s inv (inv = 1 / max(|s|, eps)), whose gradients are
 // g = (a - s^ (s^.a)) inv, from ten dot products over D. With q = s^.s^ (1 unless |s| < eps),
@@ -107,12 +119,8 @@ void Reductions(const float* f, const float* const tap[4], float ax, float ay, i
   float ff = 0, fs = 0, ss = 0, aa = 0, ab = 0, bb = 0, sa = 0, sb = 0, af = 0, bf = 0;
 #pragma omp simd reduction(+ : ff, fs, ss, aa, ab, bb, sa, sb, af, bf)
   for (int64_t c = 0; c < d; ++c) {
-    const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
-    const float top = f00 + ax * (f10 - f00);
-    const float bottom = f01 + ax * (f11 - f01);
-    const float s = top + ay * (bottom - top);
-    const float a = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
-    const float b = bottom - top;
+    float s, a, b;
+    Bilinear(tap, c, ax, ay, &s, &a, &b);
     ff += f[c] * f[c];
     fs += f[c] * s;
     ss += s * s;
@@ -201,12 +209,9 @@ void Accumulate(const Problem& pr, int64_t b, int64_t begin, int64_t end, Sums* 
     } else {
 #pragma omp simd reduction(+ : sq, guu, guv, gvv, bu, bv)
       for (int64_t c = 0; c < d; ++c) {
-        const float f00 = tap[0][c], f10 = tap[1][c], f01 = tap[2][c], f11 = tap[3][c];
-        const float top = f00 + ax * (f10 - f00);
-        const float bottom = f01 + ax * (f11 - f01);
-        const float r = f[c] - (top + ay * (bottom - top));
-        const float gu = (f10 - f00) + ay * ((f11 - f01) - (f10 - f00));
-        const float gv = bottom - top;
+        float sample, gu, gv;
+        Bilinear(tap, c, ax, ay, &sample, &gu, &gv);
+        const float r = f[c] - sample;
         sq += r * r;
         guu += gu * gu;
         guv += gu * gv;
