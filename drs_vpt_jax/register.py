@@ -51,6 +51,7 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample, intrinsics_problem
+from drs_vpt_jax.models.ptv3_host.prepare import check_points
 from drs_vpt_jax.utils.paths import writable_folder
 
 if TYPE_CHECKING:  # imported where used: the learned mode does not load the classical code
@@ -113,6 +114,7 @@ def load_inputs(args):
   scan, _ = read_scan(args.scan[0], "--scan", args.scan_columns)
   if len(scan) == 0:
     raise ValueError(f"--scan: {args.scan[0]} holds no points")
+  check_points(scan, f"--scan {args.scan[0]}")  # before the weights are loaded
   images = [read_image(p, "--image") for p in args.image]
   if len({im.shape for im in images}) > 1:
     raise ValueError(f"--image: all views must share one size, got {[im.shape for im in images]}")
@@ -214,11 +216,16 @@ def source_frames(args) -> list:
     if not args.frames:
       indices = list(range(n))
     elif ":" in args.frames:
-      indices = list(range(n))[slice(*(int(v) if v else None for v in args.frames.split(":")))]
+      bounds = [int(v) if v else None for v in args.frames.split(":")]
+      if any(b is not None and not -n <= b <= n for b in bounds):
+        raise IndexError
+      indices = list(range(n))[slice(*bounds)]
     else:
       indices = [int(v) for v in args.frames.split(",")]
   except ValueError:
     raise ValueError(f"--frames: expected i,j,k or start:stop, got {args.frames!r}") from None
+  except IndexError:
+    indices = []  # a bound beyond the source: refused below
   if not indices or not all(0 <= i < n for i in indices):
     raise ValueError(f"--frames {args.frames!r}: the {args.source} source has {n} items")
   return [source[i] for i in indices]

@@ -97,7 +97,10 @@ def read_scan(path: str, dataset: str = "scan", columns: int | None = None
   if ext == ".bin":
     return read_bin_scan(path, dataset, columns)
   if ext == ".npy":
-    arr = np.load(need(path, dataset))
+    try:
+      arr = np.load(need(path, dataset), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+      raise BadSample(f"{dataset}: {path} is not a NumPy array file ({e})") from None
     if arr.ndim != 2 or arr.shape[1] < 3:
       raise BadSample(f"{dataset}: {path} holds an array of shape {arr.shape}, expected [N, >=3]")
     return arr[:, :3].astype(np.float32), (arr[:, 3].astype(np.float32) if arr.shape[1] > 3 else None)
@@ -154,6 +157,15 @@ def declared_points(path: str, dataset: str) -> int:
   if record is not None and os.path.getsize(path) - size < declared * record:
     raise BadSample(f"{dataset}: {path} holds {os.path.getsize(path) - size} data bytes, "
                     f"its header declares {declared} points of {record} bytes (truncated)")
+  ascii_body = (field("DATA") == [b"ascii"] if ext == ".pcd"
+                else (field("format") or [b""])[0] == b"ascii")
+  if ascii_body:  # open3d fills the missing rows of a short ASCII body with garbage (measured)
+    with open(path, "rb") as f:
+      f.seek(size)
+      rows = sum(1 for line in f if line.strip())
+    if rows < declared:
+      raise BadSample(f"{dataset}: {path} holds {rows} data rows, its header declares "
+                      f"{declared} points (truncated)")
   return declared
 
 
