@@ -51,12 +51,10 @@ for absent in grain open3d ml_collections jaxopt torch; do
     fail "$absent is importable in the check venv; the GPU image lacks it"
   fi
 done
-echo "== 3. the scene cache"
-if [ ! -d .scenes ] || [ -z "$(ls -A .scenes 2>/dev/null)" ]; then
-  [ -x .venv/bin/python ] || fail "no .scenes and no project venv (make install) to render it"
-  JAX_PLATFORMS=cpu .venv/bin/python benchmarks/device_learn.py --prepare .scenes \
-      || fail "could not render the scene cache"
-fi
+echo "== 3. the scene cache (its present scenes read, the missing ones rendered)"
+[ -x .venv/bin/python ] || fail "no project venv (make install) to render the scene cache"
+JAX_PLATFORMS=cpu .venv/bin/python benchmarks/device_learn.py --prepare .scenes \
+    || fail "could not render the scene cache"
 echo "== 4. the tree as it travels"
 TREE=$CHECK/tree
 rm -rf "$TREE" && mkdir -p "$TREE"

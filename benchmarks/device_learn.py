@@ -44,7 +44,14 @@ def _sources(cfg, folder: str, train_scenes: int):
 
 
 def prepare(folder: str, train_scenes: int) -> None:
+  """Render (or find) the scenes in `folder`; entries of another scene config or generator
+  version there are removed: the folder is what travels, and only this digest is read."""
   train, held_out, _, _ = _sources(synthetic_config(), folder, train_scenes)
+  for stale in os.listdir(folder):
+    if stale != train.digest and len(stale) == 16 and os.path.isdir(os.path.join(folder, stale)):
+      print(f"removing {os.path.join(folder, stale)}: scenes of another config or generator",
+            flush=True)
+      shutil.rmtree(os.path.join(folder, stale))
   start = time.perf_counter()
   for source in (train, held_out):
     for i in range(len(source)):

@@ -3,8 +3,8 @@
 A scene is a function of (SyntheticConfig, seed) alone, and its perturbation is applied to the
 scan afterwards (pipeline.ToExample), so a rendered scene serves every epoch and every
 perturbation of it. Layout: `<root>/<config digest>/<seed>.npz`, root by default
-~/.cache/drs_vpt_jax/scenes, the digest over the config's fields (another image size or LiDAR
-is another folder). An entry is written to a temporary file and renamed, so a killed run leaves
+~/.cache/drs_vpt_jax/scenes, the digest over the config's fields and the generator's version
+(another image size, LiDAR or generator is another folder). An entry is written to a temporary file and renamed, so a killed run leaves
 none half-written; read back, it must load, carry its own seed and digest and pass
 `sample.validate`, else it is rendered again and rewritten (logged, counted in `rerendered`).
 `python -m drs_vpt_jax.data.precompute --source synthetic` fills a cache ahead of training.
@@ -23,7 +23,7 @@ import zipfile
 import numpy as np
 
 from drs_vpt_jax.data.sample import BadSample, Sample, validate
-from drs_vpt_jax.data.synthetic import SyntheticScenes, render_sample
+from drs_vpt_jax.data.synthetic import GENERATOR_VERSION, SyntheticScenes, render_sample
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +33,10 @@ _OPTIONAL = ("depth", "normals", "intensity")
 
 
 def config_digest(scenes: SyntheticScenes) -> str:
-  """16 hex digits over the scene generator's config (the seed is the file name)."""
-  fields = json.dumps(dataclasses.asdict(scenes.config), sort_keys=True)
+  """16 hex digits over the scene generator's config and version (the seed is the file
+  name): a changed generator never reads the entries of the old one."""
+  fields = json.dumps(dataclasses.asdict(scenes.config) | {"version": GENERATOR_VERSION},
+                      sort_keys=True)
   return hashlib.sha256(fields.encode()).hexdigest()[:16]
 
 

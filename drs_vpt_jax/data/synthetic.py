@@ -32,6 +32,8 @@ from drs_vpt_jax.utils.o3d import import_open3d
 
 DATASET = "synthetic"
 HELD_OUT_START = 1_000_000  # seeds >= this are the held-out split
+# Bumped whenever a seed's scene changes (the scene cache keys its entries by it too).
+GENERATOR_VERSION = 1
 
 # T_cam_sensor of each rig (camera: OpenCV, x right, y down, z forward): (R rows, t in metres),
 # rounded from the datasets' calibrations.
