@@ -6,7 +6,8 @@ On the checkpoint's held-out scenes (its first eval source, as `benchmarks/basin
 model's own pyramids, level intrinsics (`heads.pyramid.level_pixel_maps`) and alignment config:
   - sweep: each level's robust cost at exp(d e_k) T_gt for each of the six axes k of the left
     update (translation +-0.2 m, rotation +-2 deg, 21 steps), and where along it the cost is
-    lowest (0 if the minimum is at the truth);
+    lowest (0 if the minimum is at the truth): of the sum the solver minimises ("sum", which
+    falls wherever points leave the map) and of its mean per counted point ("mean");
   - drift: the refinement started at the truth, the pose error after each level.
 Medians, 90th percentiles and worst scenes; JSON on stdout and in --out/energy.json.
 """
@@ -69,17 +70,19 @@ def main():
       K = geo.map_intrinsics(b["intrinsics"][:, 0], *pixel_map)
 
       def element(T, points, lvl, K):
-        cost = lambda xi: accumulate_normal_equations(geo.matmul(geo.se3_exp(xi), T), points,
-                                                      lvl, K, config).cost
+        def cost(xi):
+          ne = accumulate_normal_equations(geo.matmul(geo.se3_exp(xi), T), points, lvl, K,
+                                           config)
+          return jnp.stack([ne.cost, ne.cost / jnp.maximum(ne.num_valid, 1)])
         return jax.vmap(jax.vmap(cost))(jnp.asarray(offsets, T.dtype))
       costs.append(jax.vmap(element)(b["T_cam0_scan"], b["scan"]["coord_0"], lv, K))
-    return jnp.stack(costs, 1), out.alignment.T_levels  # [B, L, 6, STEPS], [L, B, 4, 4]
+    return jnp.stack(costs, 1), out.alignment.T_levels  # [B, L, 6, STEPS, 2], [L, B, 4, 4]
 
   argmins, drifts = [], []
   for batch in batches:
     costs, T_levels = jax.tree.map(np.asarray, run(params, jax.tree.map(jnp.asarray, batch)))
-    best = np.argmin(costs, -1)  # [B, L, 6]
-    argmins.append(np.linspace(-1, 1, STEPS)[best] * np.asarray(SPAN))
+    best = np.argmin(costs, -2)  # [B, L, 6, 2]: of the sum, and of the mean per valid point
+    argmins.append(np.linspace(-1, 1, STEPS)[best] * np.asarray(SPAN)[:, None])
     T_gt = np.asarray(batch["T_cam0_scan"], np.float64)
     drifts.append(np.stack([np.stack(errors(T.astype(np.float64), T_gt), -1) for T in T_levels],
                            1))  # [B, L, 2]
@@ -87,10 +90,11 @@ def main():
   units = [1.0] * 3 + [float(np.rad2deg(1.0))] * 3
   result = {"checkpoint": args.checkpoint, "step": step, "source": name,
             "scenes": len(argmins),
-            "sweep_argmin": {f"level_{l}": {
-                axis: {"abs": _stats(np.abs(argmins[:, l, k]) * units[k]),
-                       "signed_median": float(np.median(argmins[:, l, k]) * units[k])}
-                for k, axis in enumerate(AXES)} for l in range(argmins.shape[1])},
+            "sweep_argmin": {f"{kind}/level_{l}": {
+                axis: {"abs": _stats(np.abs(argmins[:, l, k, j]) * units[k]),
+                       "signed_median": float(np.median(argmins[:, l, k, j]) * units[k])}
+                for k, axis in enumerate(AXES)}
+                for j, kind in enumerate(("sum", "mean")) for l in range(argmins.shape[1])},
             "units": "tx, ty, tz in m; rx, ry, rz in deg",
             "gt_drift": {f"level_{l}": {"rot_deg": _stats(drifts[:, l, 0]),
                                         "trans_m": _stats(drifts[:, l, 1])}
