@@ -33,7 +33,7 @@ train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
 	    --workdir out/train_synthetic
 
-# At most 2 hours on 2 CPU cores (configs/mix.py:synthetic_long); rerun in the same workdir to
+# About 1.5 hours on 2 CPU cores (configs/mix.py:synthetic_long); rerun in the same workdir to
 # resume. In the background: nohup make train-long > out/train_long.log 2>&1 &
 train-long: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic_long \

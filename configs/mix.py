@@ -150,9 +150,10 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
 
 
 def _synthetic_long(c: ml_collections.ConfigDict) -> None:
-  """`synthetic` for `make train-long` (about 2 hours on 2 CPU cores at 0.6 s a step,
-  resumable): 10,000 training scenes, each rendered once into the scene cache and seen about
-  twice with fresh perturbations, and 6.7x the steps; evaluations every 2,000 steps."""
+  """`synthetic` for `make train-long` (about 1.5 hours on 2 quiet CPU cores at 1.9 steps/s,
+  measured 2026-12-24; resumable): 10,000 training scenes, each rendered once into the scene
+  cache and seen about twice with fresh perturbations, and 6.7x the steps; evaluations every
+  2,000 steps."""
   _synthetic(c)
   c.data.sources.synthetic.size = 10_000
   c.optim.update(total_steps=10_000, warmup_steps=300)
