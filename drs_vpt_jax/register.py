@@ -439,6 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (ValueError, BadSample, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "pose.json"), "w") as f:
     json.dump(record, f, indent=1)
   paths = write_pictures(args.out, result, T_ref)

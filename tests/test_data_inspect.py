@@ -46,8 +46,8 @@ WRITERS = {
                                  ["scene=redkitchen", f"cache_dir={root}/cache"]),
     "twelvescenes": lambda root: (test_data_indoor.write_room(root),
                                   ["room=office2/5a", f"cache_dir={root}/cache"]),
-    # 1,000 scenes: items 0, 500, 999 (seed 50,000 of the default 100,000 has a map cloud that
-    # misses camera 0's view: found by this command, docs/data.md).
+    # 1,000 scenes: items 0, 500, 999 (this command found seed 50,000 of the default 100,000
+    # blind to its map cloud, since redrawn: docs/data.md).
     "synthetic": lambda root: (None, ['scenes={"image_hw": [56, 70], "map_hw": [30, 40]}',
                                       "size=1000"]),
     "generic": lambda root: (test_data_generic._folder(str(root / "a")) and None,

@@ -98,3 +98,19 @@ def test_scans_come_in_their_sensors_frame(scene):
     assert np.percentile(sample.points[:, 2], 5) < -1.0
   with pytest.raises(ValueError, match="rig"):
     synthetic.SyntheticConfig(rig="velodyne")
+
+
+def test_a_camera_that_hardly_sees_the_scan_is_drawn_again(monkeypatch):
+  """Held-out seed 1,000,006 of the synthetic training config drew a camera 0 that saw none
+  of its map cloud (0.0 %, benchmarks/scene_view.py); camera 0 is drawn again until it sees at
+  least MIN_IN_VIEW. A seed whose first camera sees enough is rendered as before."""
+  config = synthetic.SyntheticConfig(num_views=1, image_hw=(112, 154), lidar_beams=16,
+                                     lidar_steps=512, map_views=3, map_hw=(45, 60))
+  seed = synthetic.HELD_OUT_START + 6
+  redrawn, kept = synthetic.render_sample(seed, config), synthetic.render_sample(0, config)
+  assert synthetic.in_view_share(redrawn) >= synthetic.MIN_IN_VIEW
+  monkeypatch.setattr(synthetic, "MAX_CAMERAS", 1)  # the generator before version 2
+  assert synthetic.in_view_share(synthetic.render_sample(seed, config)) < 0.001
+  first = synthetic.render_sample(0, config)
+  np.testing.assert_array_equal(first.images, kept.images)
+  np.testing.assert_array_equal(first.points, kept.points)

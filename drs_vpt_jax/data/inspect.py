@@ -118,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parser().parse_args(argv)
   try:
     if args.out:
-      writable_folder(args.out)  # before reading anything
+      os.makedirs(writable_folder(args.out), exist_ok=True)  # before reading anything
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -33,7 +33,7 @@ from drs_vpt_jax.utils.o3d import import_open3d
 DATASET = "synthetic"
 HELD_OUT_START = 1_000_000  # seeds >= this are the held-out split
 # Bumped whenever a seed's scene changes (the scene cache keys its entries by it too).
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: camera 0 drawn again while it sees under MIN_IN_VIEW of the scan
 
 # T_cam_sensor of each rig (camera: OpenCV, x right, y down, z forward): (R rows, t in metres),
 # rounded from the datasets' calibrations.
@@ -272,8 +272,35 @@ def view0_geometry(seed: int, config: SyntheticConfig = SyntheticConfig()
 
 
 def render_sample(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Sample:
-  """The sample of one seed (deterministic)."""
+  """The sample of one seed (deterministic). A camera 0 that sees less than MIN_IN_VIEW of
+  the scan is drawn again (at most MAX_CAMERAS times; the scene's other draws follow it), so
+  that no sample hands out a scan its camera hardly sees."""
   kind, prims, r, T0, rng = _scene(seed, config)
+  for _ in range(MAX_CAMERAS):
+    sample = _render(seed, config, kind, prims, r, T0, rng)
+    if in_view_share(sample) >= MIN_IN_VIEW:
+      break
+    T0 = _camera_0(kind, prims, rng)
+  return sample
+
+
+MIN_IN_VIEW = 0.02  # share of the scan's points in camera 0's image at the truth
+MAX_CAMERAS = 10
+
+
+def in_view_share(sample: Sample) -> float:
+  """The share of the scan's points that view 0 sees (in front, inside the image)."""
+  T, K = sample.T_cam0_scan.astype(np.float64), sample.intrinsics[0].astype(np.float64)
+  p = sample.points @ T[:3, :3].T + T[:3, 3]
+  z = np.maximum(p[:, 2], 1e-6)
+  u, v = p[:, 0] / z * K[0, 0] + K[0, 2], p[:, 1] / z * K[1, 1] + K[1, 2]
+  h, w = sample.image_hw
+  return float(np.mean((p[:, 2] > 1e-3) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5)
+                       & (v <= h - 0.5)))
+
+
+def _render(seed: int, config: SyntheticConfig, kind: str, prims, r: Renderer, T0: np.ndarray,
+            rng: np.random.Generator) -> Sample:
   K = _intrinsics(config.image_hw, config.fov_deg)
   views = [r.view(T0, K, config.image_hw)]
   poses = [T0]
