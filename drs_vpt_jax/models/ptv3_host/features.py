@@ -34,12 +34,33 @@ def scene_scale(coord: np.ndarray) -> float:
 
 def estimate_normals(coord: np.ndarray, k: int = 16,
                      sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-  """Unit normals [N, 3] from a k-nearest-neighbour plane fit, facing the sensor."""
-  o3d = import_open3d()
+  """Unit normals [N, 3] from a k-nearest-neighbour plane fit, facing the sensor: open3d's,
+  or, where open3d is not installed (an accelerator host's image), the same fit with SciPy's
+  k-d tree (`knn_plane_normals`)."""
+  try:
+    o3d = import_open3d()
+  except ImportError:
+    return knn_plane_normals(coord, k, sensor_origin)
   cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(coord, np.float64)))
   cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=k))
   cloud.orient_normals_towards_camera_location(np.asarray(sensor_origin, np.float64))
   return np.asarray(cloud.normals, np.float32)
+
+
+def knn_plane_normals(coord: np.ndarray, k: int = 16,
+                      sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+  """Unit normals [N, 3]: the least-variance direction of each point's k nearest neighbours
+  (itself included), turned to face the sensor. open3d's estimate without open3d."""
+  from scipy.spatial import cKDTree  # noqa: PLC0415
+  coord = np.asarray(coord, np.float64)
+  k = min(k, len(coord))
+  _, neighbours = cKDTree(coord).query(coord, k)
+  local = coord[neighbours.reshape(len(coord), k)]
+  local = local - local.mean(1, keepdims=True)
+  normals = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))[1][:, :, 0]
+  towards = np.asarray(sensor_origin, np.float64) - coord
+  normals = np.where(np.sum(normals * towards, -1, keepdims=True) < 0, -normals, normals)
+  return normals.astype(np.float32)
 
 
 def sonata_features(coord: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, float]:
