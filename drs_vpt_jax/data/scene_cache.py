@@ -28,8 +28,8 @@ from drs_vpt_jax.data.synthetic import GENERATOR_VERSION, SyntheticScenes, rende
 log = logging.getLogger(__name__)
 
 DEFAULT_ROOT = "~/.cache/drs_vpt_jax/scenes"
-_ARRAYS = ("images", "intrinsics", "T_cam0_cami", "points", "T_cam0_scan", "depth", "normals")
-_OPTIONAL = ("depth", "normals", "intensity")
+_ARRAYS = ("images", "intrinsics", "T_cam0_cami", "points", "T_cam0_scan")
+_OPTIONAL = ("depth", "normals", "intensity")  # stored where the sample has them
 
 
 def config_digest(scenes: SyntheticScenes) -> str:
