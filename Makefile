@@ -41,7 +41,7 @@ train-long: $(STAMP)
 
 # A rendered street: its LiDAR sweep aligned to the image by the classical mode (out/demo).
 demo: $(STAMP)
-	$(PY) -m drs_vpt_jax.calibration_demo --out out/demo
+	$(PY) -m drs_vpt_jax.calib.demo --out out/demo
 
 # The feature-metric refinement on a synthetic feature pyramid (out/align_demo).
 demo-features: $(STAMP)

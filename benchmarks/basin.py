@@ -9,7 +9,7 @@ evaluation saw), each refinement starts at the truth moved on the left (camera f
 rotation of each size about a random axis and a translation of each length in a random
 direction, and succeeds when it ends within 2 deg / 0.2 m. Methods on the same starts:
   - learned: DRS-VPT's unrolled refinement on its own pyramids (the finest level);
-  - classical: the edge-feature mode (align/classical.py) on the first `classical_scenes`;
+  - classical: the edge-feature mode (calib/) on the first `classical_scenes`;
   - none: the start itself.
 Also the fixed point: started at the truth, the median drift after the finest level. Writes
 basin.json and basin.png (PixLoc-style success curves) into --out, prints the JSON.
@@ -51,7 +51,7 @@ def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def classical_refine(batch: dict, T_start: np.ndarray, e: int) -> np.ndarray:
   """The classical mode from T_start [4, 4] for element e, its scan moved to the unperturbed
   sensor frame first (ranges are measured from the scan origin)."""
-  from drs_vpt_jax.align.calibrate import Frame, calibrate  # noqa: PLC0415
+  from drs_vpt_jax.calib.solve import Frame, calibrate  # noqa: PLC0415
   M = np.linalg.inv(batch["T_cam0_scan_prior"][e]) @ batch["T_cam0_scan"][e]  # scan -> sensor
   points = batch["points"][e][batch["point_mask"][e]] @ M[:3, :3].T + M[:3, 3]
   result = calibrate([Frame(batch["images"][e, 0], batch["intrinsics"][e, 0], points,

@@ -16,9 +16,9 @@ mount jittered). A trial is a random left perturbation of the true T_cam_scan: r
 U(1, 2) deg about a random axis, translation U(10, 20) cm along a random direction (camera
 frame).
   single: each frame alone, `--trials` perturbations per frame;
-  multi: all frames together (align/calibrate.py: one correction shared by the frames, each
+  multi: all frames together (calib/solve.py: one correction shared by the frames, each
     frame's start its truth moved by the same perturbation), `--trials` perturbations.
-Per trial: start, raw result and accepted (align/classical_check.py: the start where rejected)
+Per trial: start, raw result and accepted (calib/check.py: the start where rejected)
 rotation (geodesic, deg) and translation (m) errors, the mean over the frames in multi mode.
 Summary, overall and per frame (single): share of trials whose rotation / translation fell,
 medians, the worst result, failures, the share rejected and the share of accepted results
@@ -74,7 +74,7 @@ def folder_frames(folders: list[str]) -> list[tuple]:
 
 def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
   """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds first..first+n-1."""
-  from drs_vpt_jax.calibration_demo import SCENE
+  from drs_vpt_jax.calib.demo import SCENE
   from drs_vpt_jax.data import synthetic
   out = []
   for seed in range(first, first + n):
@@ -86,13 +86,13 @@ def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
 
 def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, config) -> dict:
   """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
-  from drs_vpt_jax.align import calibrate, classical_check
-  inputs = [calibrate.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
+  from drs_vpt_jax.calib import check, solve
+  inputs = [solve.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
-  result = calibrate.calibrate(inputs, config)
+  result = solve.calibrate(inputs, config)
   seconds = time.perf_counter() - start
-  verdict = classical_check.check(result, inputs,
-                                  rules=classical_check.CheckConfig(min_frames=min_frames))
+  verdict = check.check(result, inputs,
+                                  rules=check.CheckConfig(min_frames=min_frames))
   truth = [f[4] for f in frames]
   mean = lambda poses: tuple(np.mean([pose_errors(T, T_true)[k] for T, T_true in
                                       zip(poses, truth)]) for k in (0, 1))
@@ -109,20 +109,20 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, con
 
 def run(frames: list[tuple], modes: list[str], trials: int, seed: int, min_frames: int,
         config) -> dict:
-  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.calib import starts
   out, timer = {"config": repr(config)}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], classical.perturbation(rng), timer, min_frames, config)
+      rows += [_trial([frame], starts.perturbation(rng), timer, min_frames, config)
                for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, classical.perturbation(rng), timer, min_frames, config)
+    rows = [_trial(frames, starts.perturbation(rng), timer, min_frames, config)
             for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
@@ -162,8 +162,8 @@ def classical_config(settings: list[str], parser: argparse.ArgumentParser):
   """The default ClassicalConfig with FIELD=VALUE settings (Python literals)."""
   import ast
   import dataclasses
-  from drs_vpt_jax.align import classical
-  fields = {f.name for f in dataclasses.fields(classical.ClassicalConfig)}
+  from drs_vpt_jax.calib.config import ClassicalConfig
+  fields = {f.name for f in dataclasses.fields(ClassicalConfig)}
   changes = {}
   for item in settings:
     name, _, value = item.partition("=")
@@ -173,7 +173,7 @@ def classical_config(settings: list[str], parser: argparse.ArgumentParser):
       changes[name] = ast.literal_eval(value)
     except (ValueError, SyntaxError):
       parser.error(f"--set {item}: the value is not a Python literal")
-  return dataclasses.replace(classical.ClassicalConfig(), **changes)
+  return dataclasses.replace(ClassicalConfig(), **changes)
 
 
 def main():

@@ -44,7 +44,8 @@ def main():
   import jax.numpy as jnp
 
   from drs_vpt_jax import geometry as geo, train
-  from drs_vpt_jax.align.gauss_newton import PyramidLevel, accumulate_normal_equations
+  from drs_vpt_jax.align.gauss_newton import accumulate_normal_equations
+  from drs_vpt_jax.align.types import PyramidLevel
   from drs_vpt_jax.models.heads.pyramid import level_pixel_maps
   from drs_vpt_jax.models.vit import PATCH, normalize
 

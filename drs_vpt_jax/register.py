@@ -13,7 +13,7 @@ Scans: .bin (KITTI float32 x y z i), .npy ([N, >=3]), .ply, .pcd. --calib: a KIT
 (object or odometry layout) gives K of --camera and the reference T_cam_scan (errors are
 reported against it); --init-pose FILE (a 4x4 text matrix) is the classical mode's initial
 guess (default: the reference). The classical mode calibrates one extrinsic over several
-frames of a rig (align/calibrate.py): repeat --scan/--image pairs (one --calib for all or one
+frames of a rig (calib/solve.py): repeat --scan/--image pairs (one --calib for all or one
 per frame), or name a dataset reader's items (--source/--root/--frames; the reference is the
 reader's calibration). pose.json then also holds "frames" (each frame's poses and errors), and
 overlay_frame_<k>.png shows each frame before and after. A result is accepted from
@@ -31,7 +31,7 @@ size or intrinsics, a missing checkpoint), a scan that does not project into the
 classical mode's initial guess, or at the learned mode's result), or too few scan edge points
 in view for the classical mode; 3 the registration failed (pose.json is written, marked
 "failed", holding the pose the solver kept), or the classical mode's self-check rejected its
-result (align/classical_check.py: the start is written back unchanged, with the reason; its
+result (calib/check.py: the start is written back unchanged, with the reason; its
 "verdict" also lists the directions the edges do not constrain and per-axis sigmas). A
 non-finite pose is never written.
 """
@@ -42,35 +42,16 @@ import argparse
 import json
 import os
 import sys
-from typing import TYPE_CHECKING, NamedTuple, Sequence
+from typing import Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
-from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample, intrinsics_problem
 from drs_vpt_jax.models.ptv3_host.prepare import check_points
+from drs_vpt_jax.registration import Result, check_in_view, pose_record, verdict
 from drs_vpt_jax.utils.paths import writable_folder
-
-if TYPE_CHECKING:  # imported where used: the learned mode does not load the classical code
-  from drs_vpt_jax.align import classical_check
-
-
-class Result(NamedTuple):
-  """What the pictures need, from either mode (levels coarse to fine)."""
-  image: np.ndarray  # uint8 [H, W, 3] the aligned image (view 0) at the solver's resolution
-  K: np.ndarray  # [3, 3]
-  voxels: np.ndarray  # [K, 3] scan-frame points the alignment projects
-  T_init: np.ndarray  # [4, 4]
-  T_final: np.ndarray  # [4, 4]
-  T_levels: np.ndarray  # [L, 4, 4]
-  failed: bool
-  image_features: list  # [h, w, D] per level
-  point_features: list  # [K, D] per level
-  confidences: dict  # name -> [h, w] map
-  verdict: dict | None = None  # the classical mode's self-check (align/classical_check.py)
 
 
 def attach_values(argv: Sequence[str], options: Sequence[str] = ("--intrinsics",)) -> list[str]:
@@ -160,11 +141,11 @@ def run_learned(args, images, intrinsics, scan) -> Result:
 
 
 def classical_frames(args) -> tuple[list, list]:
-  """The classical mode's frames (align.calibrate.Frame) and their reference poses (or None):
+  """The classical mode's frames (calib.solve.Frame) and their reference poses (or None):
   the items `--frames` of a dataset reader (--source/--root/--option; the reference is the
   reader's calibration), or the --scan/--image pairs (one --calib or --intrinsics for all, or
   one --calib per frame). The guess is --init-pose for every frame, else the reference."""
-  from drs_vpt_jax.align.calibrate import Frame  # noqa: PLC0415
+  from drs_vpt_jax.calib.solve import Frame  # noqa: PLC0415
   from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
   guess = read_pose(args.init_pose) if args.init_pose else None
   if args.source:
@@ -231,158 +212,6 @@ def source_frames(args) -> list:
   return [source[i] for i in indices]
 
 
-def run_classical(frames: list, rules: classical_check.CheckConfig) -> tuple[list, int]:
-  """Calibrate the frames jointly and check the result by `rules` (a CheckConfig): (each
-  frame's Result, the frame whose pictures are drawn: the first one used; only it carries the
-  feature maps)."""
-  from drs_vpt_jax.align import calibrate, classical, classical_check  # noqa: PLC0415
-  config = classical.ClassicalConfig()
-  c = calibrate.calibrate(frames, config)
-  if not c.used.any():
-    counts = ", ".join(str(len(e.points)) for e in c.edges)
-    raise ValueError(f"--mode classical: {counts} scan depth-edge points in view under the "
-                     f"initial guess, fewer than the {config.min_edge_points} it needs in at "
-                     "least one frame (a scan with few depth discontinuities, or one that barely "
-                     "overlaps the image)")
-  v = classical_check.check(c, frames, rules)
-  verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
-      "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
-  shown = int(np.argmax(c.used))
-  results = [Result(f.image, f.K, e.points, f.T_init, v.T_cam_scan[k], c.T_stages[:, k],
-                    v.status == "rejected", [], [], {}, verdict)
-             for k, (f, e) in enumerate(zip(frames, c.edges))]
-  f, e = frames[shown], c.edges[shown]
-  h, w = f.image.shape[:2]
-  maps = [m[:h * m.shape[0] // c.canvas[0], :w * m.shape[1] // c.canvas[1], :1]
-          for m in e.image_features]  # the chamfer maps
-  # An edge point's target value on the chamfer map is 0 (on an edge).
-  targets = [np.zeros((len(e.points), 1), np.float32) for _ in maps]
-  confidences = {f"chamfer map level {i}": m[..., 0] for i, m in enumerate(maps)} | {
-      "edge map (full resolution)": classical.edge_strength(classical.grayscale(f.image), 1.0)}
-  results[shown] = results[shown]._replace(image_features=maps, point_features=targets,
-                                           confidences=confidences)
-  return results, shown
-
-
-def check_in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
-                  pose: str) -> None:
-  """ValueError when no point of the scan projects into the image under T (at `pose`)."""
-  from drs_vpt_jax.data.transforms import in_view  # noqa: PLC0415
-  if not in_view(np.asarray(points, np.float64), T, K, image_hw).any():
-    raise ValueError(f"the scan does not project into the image under {pose} (no point in front "
-                     "of the camera and inside the image): check the intrinsics, the pose and "
-                     "that the scan and the image overlap; nothing written")
-
-
-def verdict(record: dict) -> str:
-  """One line for the terminal: registered or failed, and the errors against the reference."""
-  text = "FAILED: the refinement's solve failed, pose.json holds the pose it kept" if (
-      record["failed"]) else "registered"
-  if "verdict" in record:  # the classical mode's self-check says why
-    text = ("FAILED, " if record["failed"] else "") + record["verdict"]["reason"]
-  errors = record.get("errors")
-  if errors:
-    last = list(errors)[-1]
-    text += (f"; against the reference: start {errors['init']['rot_deg']:.2f} deg "
-             f"{errors['init']['trans_m']:.3f} m -> {last} {errors[last]['rot_deg']:.2f} deg "
-             f"{errors[last]['trans_m']:.3f} m")
-  return text
-
-
-def pose_record(result: Result, T_ref: np.ndarray | None) -> dict:
-  """JSON-able poses (and errors against T_ref); ValueError on a non-finite pose."""
-  from drs_vpt_jax.evaluation.metrics import pose_errors  # noqa: PLC0415
-  for name in ("T_init", "T_final", "T_levels"):
-    if not np.all(np.isfinite(getattr(result, name))):
-      raise ValueError(f"the {name} pose is not finite; nothing written")
-  record = {"T_cam0_scan": result.T_final.tolist(), "T_init": result.T_init.tolist(),
-            "T_levels": result.T_levels.tolist(), "failed": bool(result.failed),
-            "K_solver": result.K.tolist(), "image_hw_solver": list(result.image.shape[:2])}
-  if result.verdict is not None:
-    record["verdict"] = result.verdict
-  if T_ref is not None:
-    poses = np.stack([result.T_init, *result.T_levels, result.T_final])
-    errors = pose_errors(poses, np.broadcast_to(T_ref, poses.shape))
-    names = ["init"] + [f"level_{i}" for i in range(len(result.T_levels))] + ["result"]
-    record["reference"] = T_ref.tolist()
-    record["errors"] = {n: {"rot_deg": float(errors["rot_deg"][k]),
-                            "trans_m": float(errors["trans_m"][k])} for k, n in enumerate(names)}
-  return record
-
-
-def _project(T: np.ndarray, K: np.ndarray, points: np.ndarray, hw: tuple[int, int]):
-  """(uv [N, 2], depth [N], in image [N]) of scan points under T (geometry.camera)."""
-  p = geo.transform(jnp.asarray(T, jnp.float32), jnp.asarray(points, jnp.float32))
-  uv, valid = geo.project(p, jnp.asarray(K, jnp.float32), hw)
-  return np.asarray(uv), np.asarray(p[:, 2]), np.asarray(valid)
-
-
-def _upscaled(result: Result, min_width: int) -> Result:
-  """The image enlarged by an integer factor to at least min_width pixels, K following."""
-  f = max(1, -(-min_width // result.image.shape[1]))
-  K = result.K.astype(np.float64).copy()
-  K[:2, :2] *= f
-  K[:2, 2] = (K[:2, 2] + 0.5) * f - 0.5
-  return result._replace(image=np.repeat(np.repeat(result.image, f, 0), f, 1), K=K)
-
-
-def overlay_panel(result: Result, min_width: int = 640) -> np.ndarray:
-  """The scan by depth on the image before and after refinement (one depth range)."""
-  result = _upscaled(result, min_width)
-  hw = result.image.shape[:2]
-  overlays, depth_range = [], None
-  for T in (result.T_init, result.T_final):
-    uv, z, valid = _project(T, result.K, result.voxels, hw)
-    if depth_range is None:
-      depth_range = (float(np.percentile(z[valid], 2)), float(np.percentile(z[valid], 98))
-                     ) if valid.any() else (0.0, 1.0)
-    overlays.append(viz.overlay_points(result.image, uv, z, valid, radius=2,
-                                       value_range=depth_range, depth=z))
-  return viz.panel(overlays, ["scan by depth, before refinement", "after refinement"])
-
-
-def write_pictures(out_dir: str, result: Result, T_ref: np.ndarray | None,
-                   min_width: int = 640) -> list[str]:
-  """overlay.png, similarity.png, features.png, confidence.png in out_dir."""
-  paths = [viz.save_png(os.path.join(out_dir, "overlay.png"), overlay_panel(result, min_width))]
-  result = _upscaled(result, min_width)
-  hw = result.image.shape[:2]
-
-  # The query: a scan point seen near the image centre under the reference (else final) pose.
-  uv, z, valid = _project(result.T_final if T_ref is None else T_ref, result.K, result.voxels, hw)
-  centre = np.array([hw[1] / 2, hw[0] / 2])
-  score = np.where(valid, np.linalg.norm(uv - centre, axis=-1), np.inf)
-  q = int(np.argmin(score))
-  tiles, titles = [], []
-  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
-    heat = viz.heatmap_rgb(viz.similarity_map(fmap, fpts[q]), hw, value_range=(-1.0, 1.0))
-    tiles.append(viz.mark(heat, tuple(uv[q])) if valid[q] else heat)
-    titles.append(f"level {i} ({fmap.shape[0]}x{fmap.shape[1]})")
-  paths.append(viz.save_png(os.path.join(out_dir, "similarity.png"), viz.panel(tiles, titles)))
-
-  tiles, titles = [], []
-  uv, z, valid = _project(result.T_final, result.K, result.voxels, hw)
-  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
-    tiles.append(_resize(viz.feature_pca_rgb(fmap), hw))
-    colours = viz.feature_pca_rgb(fpts)
-    canvas = np.full(hw + (3,), 255, np.uint8)
-    for (u, v), c in zip(uv[valid].astype(int), colours[valid]):
-      canvas[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2] = c
-    tiles.append(canvas)
-    titles += [f"image features, level {i}", f"point features, level {i}"]
-  paths.append(viz.save_png(os.path.join(out_dir, "features.png"), viz.panel(tiles, titles)))
-
-  tiles = [viz.heatmap_rgb(m, hw) for m in result.confidences.values()]
-  paths.append(viz.save_png(os.path.join(out_dir, "confidence.png"),
-                            viz.panel(tiles, list(result.confidences))))
-  return paths
-
-
-def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-  from PIL import Image  # noqa: PLC0415
-  return np.asarray(Image.fromarray(rgb).resize((hw[1], hw[0]), Image.NEAREST))
-
-
 def parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python -m drs_vpt_jax.register",
                               description=__doc__.split("\n")[0])
@@ -422,10 +251,10 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     writable_folder(args.out)  # before any work
     if args.mode == "classical":
-      from drs_vpt_jax.align.classical_check import CheckConfig  # noqa: PLC0415
-      rules = CheckConfig(min_frames=args.min_frames)  # checked before any work
+      from drs_vpt_jax.calib import run  # noqa: PLC0415
+      rules = run.CheckConfig(min_frames=args.min_frames)  # checked before any work
       frames, refs = classical_frames(args)
-      per_frame, shown = run_classical(frames, rules)
+      per_frame, shown = run.run(frames, rules)
       result, T_ref = per_frame[shown], refs[shown]
     else:
       images, intrinsics, scan, T_ref = load_inputs(args)
@@ -442,9 +271,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "pose.json"), "w") as f:
     json.dump(record, f, indent=1)
-  paths = write_pictures(args.out, result, T_ref)
+  paths = viz.write_pictures(args.out, result, T_ref)
   if len(per_frame) > 1:
-    paths += [viz.save_png(os.path.join(args.out, f"overlay_frame_{k}.png"), overlay_panel(r))
+    paths += [viz.save_png(os.path.join(args.out, f"overlay_frame_{k}.png"), viz.overlay_panel(r))
               for k, r in enumerate(per_frame)]
   print(json.dumps({"pose": os.path.join(args.out, "pose.json"), "pictures": paths,
                     "failed": record["failed"], "errors": record.get("errors")}, indent=1))

@@ -8,7 +8,7 @@ import pytest
 
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import oracle
-from drs_vpt_jax.align.gauss_newton import AlignConfig
+from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.align.refine import refine
 from drs_vpt_jax.align.residuals import l2_normalize
 from drs_vpt_jax.data import synthetic

@@ -50,9 +50,9 @@ def test_config_typos_are_rejected():
     configs_from_dict(cfg)
 
 
-def test_calibration_demo_aligns_a_rendered_street(tmp_path):
+def test_calib_demo_aligns_a_rendered_street(tmp_path):
   """`make demo`: the classical mode from a 1-2 deg / 10-20 cm start on a rendered sweep."""
-  from drs_vpt_jax import calibration_demo
+  from drs_vpt_jax.calib import demo as calibration_demo
   assert calibration_demo.main(["--out", str(tmp_path)]) == 0
   with open(os.path.join(tmp_path, "result.json")) as f:
     result = json.load(f)

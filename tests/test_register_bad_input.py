@@ -164,7 +164,8 @@ def _argv(tmp_path, changes):
 def test_bad_input_exits_2_names_it_and_writes_nothing(case, tmp_path, capsys, monkeypatch):
   changes, words = CASES[case]
   monkeypatch.setattr(register, "run_learned", lambda *a: pytest.fail("reached the model"))
-  monkeypatch.setattr(register, "run_classical", lambda *a: pytest.fail("reached the solver"))
+  from drs_vpt_jax.calib import run
+  monkeypatch.setattr(run, "run", lambda *a: pytest.fail("reached the solver"))
   if case in ("no_weights", "checkpoint_missing", "params_missing"):
     monkeypatch.undo()  # the runner itself refuses these, before it builds anything
   argv, out = _argv(tmp_path, changes)

@@ -124,20 +124,21 @@ def test_bad_input_exits_nonzero_and_writes_no_pose(tmp_path, tiny_checkpoint, c
 
 
 def test_non_finite_pose_is_never_written():
-  result = register.Result(np.zeros((28, 70, 3), np.uint8), np.eye(3), np.zeros((4, 3)),
-                           np.eye(4), np.full((4, 4), np.nan), np.tile(np.eye(4), (3, 1, 1)),
-                           False, [], [], {})
+  from drs_vpt_jax import registration
+  result = registration.Result(np.zeros((28, 70, 3), np.uint8), np.eye(3), np.zeros((4, 3)),
+                               np.eye(4), np.full((4, 4), np.nan), np.tile(np.eye(4), (3, 1, 1)),
+                               False, [], [], {})
   with pytest.raises(ValueError, match="not finite"):
-    register.pose_record(result, None)
+    registration.pose_record(result, None)
 
 
 def test_classical_mode_refines_one_frame_but_does_not_accept_it_by_default(tmp_path, capsys):
   """One frame is refined (its stages in T_levels), but by default a result needs three
   frames: rejected, the start written back, exit 3, and the user told what to do."""
-  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.calib import starts
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
-  delta = classical.perturbation(np.random.default_rng(3))  # 1-2 deg, 10-20 cm
+  delta = starts.perturbation(np.random.default_rng(3))  # 1-2 deg, 10-20 cm
   np.savetxt(tmp_path / "guess.txt", delta @ T_true)
   out = tmp_path / "classical"
   assert register.main(_args(out, mode="classical", init_pose=tmp_path / "guess.txt",
@@ -229,10 +230,10 @@ def test_classical_start_it_cannot_improve_is_returned_unchanged(tmp_path, capsy
 def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
   """Accepted from one frame (--min-frames 1): its edges leave directions unconstrained (here,
   measured: roll and t_z); they are named, and the result's move along them is taken back."""
-  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.calib import starts
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
-  np.savetxt(tmp_path / "guess.txt", classical.perturbation(np.random.default_rng(3)) @ T_true)
+  np.savetxt(tmp_path / "guess.txt", starts.perturbation(np.random.default_rng(3)) @ T_true)
   out = tmp_path / "classical"
   assert register.main(_args(out, mode="classical", init_pose=tmp_path / "guess.txt",
                             min_frames=1, **STREET)) == 0
@@ -252,10 +253,10 @@ MORE = os.path.join(os.path.dirname(REAL), "..", "kitti_object_more")
 def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
   """The three kitti_object_more frames share one calibration: from one perturbed guess they
   are solved together (--source), one correction for all, each frame's errors and overlay."""
-  from drs_vpt_jax.align import classical
+  from drs_vpt_jax.calib import starts
   from drs_vpt_jax.data.kitti import read_calibration
   _, T_true = read_calibration(os.path.join(MORE, "training", "calib", "000003.txt"), 2)
-  np.savetxt(tmp_path / "guess.txt", classical.perturbation(np.random.default_rng(3)) @ T_true)
+  np.savetxt(tmp_path / "guess.txt", starts.perturbation(np.random.default_rng(3)) @ T_true)
   out = tmp_path / "rig"
   code = register.main(["--mode", "classical", "--source", "kitti_object", "--root", MORE,
                         "--init-pose", str(tmp_path / "guess.txt"), "--out", str(out)])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from drs_vpt_jax.align.gauss_newton import AlignConfig
+from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.align.loss import ReprojectionLossConfig
 from drs_vpt_jax.align.robust import RobustKernel
 

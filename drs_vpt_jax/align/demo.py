@@ -25,7 +25,7 @@ from drs_vpt_jax import geometry as geo
 from drs_vpt_jax import viz
 from drs_vpt_jax.align import synthetic
 from drs_vpt_jax.align.configs import configs_from_dict
-from drs_vpt_jax.align.gauss_newton import AlignConfig
+from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.align.refine import refine
 from drs_vpt_jax.utils import cli
 

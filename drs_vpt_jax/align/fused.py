@@ -16,18 +16,17 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax.align.residuals import NormalEquations
+from drs_vpt_jax.align.types import AlignConfig, PyramidLevel
 from drs_vpt_jax.utils import cpp_extension
 from drs_vpt_jax.utils.platform import cpu_kernel_or_reference
 
-if TYPE_CHECKING:  # gauss_newton imports this module
-  from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
 
 Array = jax.Array
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from drs_vpt_jax.align.gauss_newton import PyramidLevel
+from drs_vpt_jax.align.types import PyramidLevel
 from drs_vpt_jax.models.heads.pyramid import level_pixel_maps
 
 PixelMaps = list[tuple[tuple[float, float], tuple[float, float]]]

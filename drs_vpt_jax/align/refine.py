@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import (AlignConfig, LevelTrace, PyramidLevel, batched,
-                                            gauss_newton)
+from drs_vpt_jax.align.gauss_newton import LevelTrace, batched, gauss_newton
+from drs_vpt_jax.align.types import AlignConfig, PyramidLevel
 
 Array = jax.Array
 

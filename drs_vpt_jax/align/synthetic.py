@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import PyramidLevel
+from drs_vpt_jax.align.types import PyramidLevel
 from drs_vpt_jax.align.refine import level_intrinsics
 
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align.gauss_newton import AlignConfig, PyramidLevel
+from drs_vpt_jax.align.types import AlignConfig, PyramidLevel
 from drs_vpt_jax.align.refine import RefineResult, initial_pose, refine
 from drs_vpt_jax.align.solver import damping_from_logit
 from drs_vpt_jax.models.heads.dpt import DPTConfig, DPTFeature, DPTRegressor, dense_adaptor

@@ -1,10 +1,10 @@
 r"""Demo: targetless camera-LiDAR calibration of a rendered street, before and after.
 
-  python -m drs_vpt_jax.calibration_demo --out out/demo [--seed 1] [--rot_deg 1,2] [--trans_m 0.1,0.2]
+  python -m drs_vpt_jax.calib.demo --out out/demo [--seed 1] [--rot_deg 1,2] [--trans_m 0.1,0.2]
 
 Renders one procedural street (data/synthetic.py: a textured, shaded image and a 64-beam LiDAR
 sweep in the Velodyne's own frame of a KITTI-like mount), moves the true extrinsic by a random
-1-2 deg / 10-20 cm, and refines it with the classical mode (align/calibrate.py: scan depth
+1-2 deg / 10-20 cm, and refines it with the classical mode (calib/: scan depth
 edges onto image edges, no trained weights), as `register --mode classical` does on a real
 KITTI frame. Writes overlay.png (the sweep on the image coloured by depth, with its colour bar:
 at the true extrinsic, the perturbed start and the result) and result.json (errors), and prints
@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from drs_vpt_jax import viz
-from drs_vpt_jax.align import calibrate, classical
+from drs_vpt_jax.calib import solve, starts
 from drs_vpt_jax.data import synthetic
 from drs_vpt_jax.evaluation.metrics import pose_errors
 
@@ -40,8 +40,8 @@ def run(out_dir: str, seed: int = 1, rot_deg: tuple[float, float] = (1.0, 2.0),
   sample = synthetic.render_sample(2 * seed + 1, SCENE)  # odd seeds are streets
   image, K, points, T_true = (sample.images[0], sample.intrinsics[0], sample.points,
                               sample.T_cam0_scan.astype(np.float64))
-  T_start = classical.perturbation(np.random.default_rng(seed), rot_deg, trans_m) @ T_true
-  result = calibrate.calibrate([calibrate.Frame(image, K, points, T_start)])
+  T_start = starts.perturbation(np.random.default_rng(seed), rot_deg, trans_m) @ T_true
+  result = solve.calibrate([solve.Frame(image, K, points, T_start)])
   poses = {"truth": T_true, "start": T_start, "classical": result.T_cam_scan[0]}
   errors = pose_errors(np.stack(list(poses.values())), np.broadcast_to(T_true, (3, 4, 4)))
   report = {name: {"rot_deg": float(errors["rot_deg"][k]), "trans_m": float(errors["trans_m"][k])}
@@ -71,7 +71,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  p = argparse.ArgumentParser(prog="python -m drs_vpt_jax.calibration_demo",
+  p = argparse.ArgumentParser(prog="python -m drs_vpt_jax.calib.demo",
                               description=__doc__.split("\n")[0])
   p.add_argument("--out", default="out/demo")
   p.add_argument("--seed", type=int, default=1)

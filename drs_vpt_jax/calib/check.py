@@ -1,6 +1,6 @@
 """Whether a classical-mode calibration can be trusted: evidence, not hope (issue 19).
 
-A result (`align.calibrate`, one frame or many) is accepted only when the tool can show it is
+A result (`calib.solve.calibrate`, one frame or many) is accepted only when the tool can show it is
 better than its start:
   - the robust chamfer cost at the result, pooled over the frames (the last stage's level, the
     same edge points and weights), must fall below the cost at the start by `min_decrease`
@@ -51,10 +51,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align import calibrate
-from drs_vpt_jax.align.calibrate import Calibration, Frame
-from drs_vpt_jax.align.classical import RIG_FRAMES, ClassicalConfig
-from drs_vpt_jax.align.gauss_newton import PyramidLevel, accumulate_normal_equations, batched
+from drs_vpt_jax.align.gauss_newton import accumulate_normal_equations, batched
+from drs_vpt_jax.align.types import PyramidLevel
+from drs_vpt_jax.calib import solve
+from drs_vpt_jax.calib.config import RIG_FRAMES, ClassicalConfig
+from drs_vpt_jax.calib.solve import Calibration, Frame
 from drs_vpt_jax.evaluation.metrics import geodesic_deg
 
 AXES = ("t_x", "t_y", "t_z (along the optical axis)", "r_x (pitch)", "r_y (yaw)",
@@ -100,9 +101,9 @@ class Verdict(NamedTuple):
 def _costs(T: jax.Array, points: jax.Array, level: PyramidLevel, K: jax.Array,
            config: ClassicalConfig) -> tuple[jax.Array, jax.Array]:
   """(pooled mean cost, each frame's mean cost [F]): T [F, 4, 4], points [F, N, 3], level
-  [F, ...], K [F, 3, 3] of the level (`calibrate.frame_costs`)."""
-  cost, weight = calibrate.frame_costs(T, points, level, K, config)
-  return calibrate.pooled(cost, weight), cost / jnp.maximum(weight, 1e-9)
+  [F, ...], K [F, 3, 3] of the level (`solve.frame_costs`)."""
+  cost, weight = solve.frame_costs(T, points, level, K, config)
+  return solve.pooled(cost, weight), cost / jnp.maximum(weight, 1e-9)
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -158,11 +159,11 @@ def _problem(result: Calibration, frames: Sequence[Frame], subset: np.ndarray | 
   config = dataclasses.replace(result.config, orientation_weight=0.0) if plain else result.config
   used = result.used if subset is None else np.isin(np.arange(len(frames)), subset) & result.used
   kept = np.flatnonzero(used)
-  points, levels = calibrate.stacked([result.edges[k] for k in kept], config)
+  points, levels = solve.stacked([result.edges[k] for k in kept], config)
   level = levels[config.stages[-1][0]]
   K = np.stack([np.asarray(frames[k].K, np.float32) for k in kept])
   return _Problem(used, points, level,
-                  calibrate.level_intrinsics_of(jnp.asarray(K), result.canvas, level), config)
+                  solve.level_intrinsics_of(jnp.asarray(K), result.canvas, level), config)
 
 
 def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = CheckConfig()
@@ -179,7 +180,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
   # The translation is refined only where both halves vouch for it; with fewer frames (the
-  # search held t_z; `classical.rig_search`) or a half that does not, the rotation alone is.
+  # search held t_z; `ClassicalConfig.rig_search`) or a half that does not, the rotation alone is.
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
     halves = _halves(result, frames)
@@ -268,7 +269,7 @@ def _subset_disagreement(frames: Sequence[Frame], result: Calibration, halves: l
   """
   D = []
   for half, problem in halves:  # by the joint's search, even for halves of 4
-    own = calibrate.solve([frames[k] for k in half], [result.edges[k] for k in half],
+    own = solve.solve([frames[k] for k in half], [result.edges[k] for k in half],
                           result.canvas, result.config)
     T_own = result.T_cam_scan.copy()
     T_own[half] = own.T_cam_scan

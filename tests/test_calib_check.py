@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from drs_vpt_jax.align.classical_check import AXES, CheckConfig, _keep_start_along, _observability
+from drs_vpt_jax.calib.check import AXES, CheckConfig, _keep_start_along, _observability
 
 DEPTH = 10.0  # metres: the edge points' median depth
 
@@ -33,14 +33,15 @@ def test_frames_whose_halves_disagree_are_rejected():
   4 frames, disagree by about 1 deg and the result is refused, the start kept."""
   import os
 
-  from drs_vpt_jax.align import calibrate, classical, classical_check
+  from drs_vpt_jax.calib import check, solve, starts
+  from drs_vpt_jax.calib.config import ClassicalConfig
   from drs_vpt_jax.data import kitti
   from conftest import require_realdata
   real = os.path.dirname(require_realdata("kitti_object_more"))
   samples = [kitti.KittiObject(os.path.join(real, "kitti_object_more"))[i] for i in range(3)]
   samples.append(kitti.KittiObject(os.path.join(real, "kitti_object"))[1])
-  D = classical.rotation(np.deg2rad([0.9, -1.0, 0.0]))  # the shared error of the guess
-  other_rig = classical.rotation(np.deg2rad([-1.0, 0.0, 0.0]))
+  D = starts.rotation(np.deg2rad([0.9, -1.0, 0.0]))  # the shared error of the guess
+  other_rig = starts.rotation(np.deg2rad([-1.0, 0.0, 0.0]))
   frames = []
   for k, s in enumerate(samples):
     T = s.T_cam0_scan.astype(np.float64)
@@ -48,12 +49,12 @@ def test_frames_whose_halves_disagree_are_rejected():
     if k % 2:  # the true extrinsic of these scans is other_rig^-1 @ T
       M = np.linalg.inv(T) @ other_rig @ T  # in the scan frame
       points = points @ M[:3, :3].T + M[:3, 3]
-    frames.append(calibrate.Frame(s.images[0], s.intrinsics[0], points, D @ T))
-  config = classical.ClassicalConfig(start_steps=(1, 1, 0))
-  result = calibrate.calibrate(frames, config)
-  halves = classical_check._halves(result, frames)
-  assert classical_check._subset_disagreement(frames, result, halves)["rot_deg"] > 0.6
-  verdict = classical_check.check(result, frames, classical_check.CheckConfig(min_subset_frames=4))
+    frames.append(solve.Frame(s.images[0], s.intrinsics[0], points, D @ T))
+  config = ClassicalConfig(start_steps=(1, 1, 0))
+  result = solve.calibrate(frames, config)
+  halves = check._halves(result, frames)
+  assert check._subset_disagreement(frames, result, halves)["rot_deg"] > 0.6
+  verdict = check.check(result, frames, check.CheckConfig(min_subset_frames=4))
   assert verdict.status == "rejected", verdict.reason
   np.testing.assert_array_equal(verdict.T_cam_scan, np.stack([f.T_init for f in frames]))
 
@@ -63,7 +64,7 @@ def test_frames_vote_by_a_sign_test():
   (summed here from binomial coefficients), or all n where no k reaches it."""
   from math import comb
 
-  from drs_vpt_jax.align.classical_check import votes_needed
+  from drs_vpt_jax.calib.check import votes_needed
   tail = lambda k, n: sum(comb(n, j) for j in range(k, n + 1)) / 2**n
   for n in range(1, 40):
     k = votes_needed(n, 0.05)

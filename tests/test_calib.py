@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from drs_vpt_jax import geometry as geo, viz
-from drs_vpt_jax.align import calibrate, classical
+from drs_vpt_jax.calib import image_edges, scan_edges, solve, starts
+from drs_vpt_jax.calib.config import FREE, ClassicalConfig
 from drs_vpt_jax.data import kitti
 from conftest import realdata, require_realdata  # noqa: E402
 
@@ -24,7 +25,7 @@ def _errors(T, T_true):
 
 def _calibrate(image, K, points, T_init):
   """The classical mode on one frame."""
-  return calibrate.calibrate([calibrate.Frame(image, K, points, T_init)])
+  return solve.calibrate([solve.Frame(image, K, points, T_init)])
 
 
 # ------------------------------------------------------------------------------ features
@@ -33,11 +34,11 @@ def _calibrate(image, K, points, T_init):
 def test_chamfer_map_is_zero_on_a_step_edge_and_grows_linearly_to_one():
   image = np.full((64, 96, 3), 40, np.uint8)
   image[:, 48:] = 200  # vertical step between columns 47 and 48
-  strength = classical.edge_strength(classical.grayscale(image), 1.0)
+  strength = image_edges.edge_strength(image_edges.grayscale(image), 1.0)
   assert set(np.argmax(strength, 1)) <= {47, 48}
-  config = classical.ClassicalConfig(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,),
+  config = ClassicalConfig(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,),
                                      tau=(4.0,), dt_smoothing=0.0, stages=((0, "rot"),))
-  (f,), (w,), canvas = classical.image_feature_maps(image, config)
+  (f,), (w,), canvas = image_edges.image_feature_maps(image, config)
   assert canvas == (64, 96) and f.shape == (64, 96, 3) and np.all(w == 1)  # + orientation
   row = f[32, :, 0]
   c = int(np.argmin(row))  # the thinned edge: one of the two columns of the step
@@ -45,8 +46,8 @@ def test_chamfer_map_is_zero_on_a_step_edge_and_grows_linearly_to_one():
   np.testing.assert_allclose(row[c - 4:c], [1.0, 0.75, 0.5, 0.25])  # DT / tau, exact
   np.testing.assert_allclose(row[c + 1:c + 5], [0.25, 0.5, 0.75, 1.0])
   assert np.all(row[:c - 4] == 1) and np.all(row[c + 5:] == 1)  # truncated beyond tau
-  edges = classical.edge_map(classical.grayscale(image), np.ones(strength.shape, bool), 1.0, 0.02)
-  smooth = classical.chamfer_map(edges, 4.0, 0.7)[32]
+  edges = image_edges.edge_map(image_edges.grayscale(image), np.ones(strength.shape, bool), 1.0, 0.02)
+  smooth = image_edges.chamfer_map(edges, 4.0, 0.7)[32]
   assert np.argmin(smooth) == c and np.all(np.diff(smooth[c - 5:c + 1]) < 0)
 
 
@@ -58,9 +59,9 @@ def test_surround_suppression_removes_texture_and_keeps_an_isolated_contour():
   image[:, 48:96] = 190
   yy, xx = np.mgrid[:96, :96]
   image[:, 96:] = np.where(((yy // 4 + xx // 4) % 2 == 0)[..., None], 30, 220)
-  gray, valid = classical.grayscale(image), np.ones(image.shape[:2], bool)
-  plain = classical.edge_map(gray, valid, 1.0, 0.1)
-  suppressed = classical.edge_map(gray, valid, 1.0, 0.1, inhibition=3.0, surround=5.0)
+  gray, valid = image_edges.grayscale(image), np.ones(image.shape[:2], bool)
+  plain = image_edges.edge_map(gray, valid, 1.0, 0.1)
+  suppressed = image_edges.edge_map(gray, valid, 1.0, 0.1, inhibition=3.0, surround=5.0)
   step = np.zeros_like(plain)
   step[8:-8, 46:50] = True  # the contour, away from the image's top and bottom borders
   interior = np.zeros_like(plain)
@@ -72,9 +73,9 @@ def test_surround_suppression_removes_texture_and_keeps_an_isolated_contour():
 
 
 def test_start_poses_cross_rotations_with_shifts_identity_first():
-  config = classical.ClassicalConfig(start_steps=(1, 1, 0), start_shift_m=0.1,
+  config = ClassicalConfig(start_steps=(1, 1, 0), start_shift_m=0.1,
                                      start_shift_steps=(1, 1, 1))
-  poses = classical.start_poses(config)
+  poses = starts.start_poses(config)
   assert poses.shape == (9 * 27, 4, 4)
   np.testing.assert_array_equal(poses[0], np.eye(4))
   shifts = {tuple(np.round(T[:3, 3], 6)) for T in poses}
@@ -98,7 +99,7 @@ def test_depth_discontinuity_marks_the_near_side_of_a_jump_only():
       np.rad2deg(np.arcsin(-rays[:, 1]))) < 4.05)
   depth = np.where(box, 10.0, 20.0)  # a box face at z = 10 m before a wall at z = 20 m
   points = rays * (depth / rays[:, 2])[:, None]
-  jump = classical.depth_discontinuity(points)[0].reshape(shape)
+  jump = scan_edges.depth_discontinuity(points)[0].reshape(shape)
   box = box.reshape(shape)
   inner = box & np.roll(box, 1, 0) & np.roll(box, -1, 0) & np.roll(box, 1, 1) & np.roll(box, -1, 1)
   rim = box & ~inner
@@ -119,28 +120,28 @@ def test_oriented_chamfer_reads_an_edge_along_the_contour_as_the_chamfer_map_doe
       np.rad2deg(np.arcsin(-rays[:, 1]))) < 4.05)
   points = rays * (np.where(box, 10.0, 20.0) / rays[:, 2])[:, None]
   K = np.array([[400.0, 0, 240], [0, 400, 120], [0, 0, 1]])
-  config = classical.ClassicalConfig(orientation_weight=0.5)
-  P, _, normal, _ = classical.edge_points(points, np.eye(4), K, (240, 480), config)
+  config = ClassicalConfig(orientation_weight=0.5)
+  P, _, normal, _ = scan_edges.edge_points(points, np.eye(4), K, (240, 480), config)
   uv = viz.project_scan(P, np.eye(4), K, (240, 480))[0]
   side = np.abs(uv[:, 0] - 240) > 30  # left and right sides (x = +-35 px), away from corners
   top = np.abs(uv[:, 1] - 120) > 25  # top and bottom (y = +-28 px)
   assert side.sum() > 20 and top.sum() > 20  # within 25 deg: the grid's diagonals do not tilt it
   assert np.all(np.abs(normal[side & ~top, 0]) > 0.9) and np.all(np.abs(normal[top & ~side, 1]) > 0.9)
   lone = np.concatenate([points, [[30.0, 0.0, 5.0]]])  # a point with no neighbouring ray
-  assert np.all(classical.depth_discontinuity(lone)[2][-1] == 0)
-  target = calibrate.point_targets(normal, config)
+  assert np.all(scan_edges.depth_discontinuity(lone)[2][-1] == 0)
+  target = solve.point_targets(normal, config)
   assert target.shape == (len(P), 3) and np.all(target[:, 0] == 0)
 
   image = np.full((64, 96, 3), 40, np.uint8)
   image[:, 48:] = 200  # a vertical edge: its gradient is horizontal
   one = dict(level_scales=(1.0,), edge_sigma=(1.0,), edge_fraction=(0.02,), tau=(4.0,),
              dt_smoothing=0.0, stages=((0, "rot"),))
-  (maps,), _, _ = classical.image_feature_maps(image, dataclasses.replace(config, **one))
-  f = classical.weighted(maps, config)
+  (maps,), _, _ = image_edges.image_feature_maps(image, dataclasses.replace(config, **one))
+  f = image_edges.weighted(maps, config)
   assert f.shape == (64, 96, 3)
-  assert classical.weighted(maps, config.rig_search()).shape == (64, 96, 1)  # the chamfer map
+  assert image_edges.weighted(maps, config.rig_search()).shape == (64, 96, 1)  # the chamfer map
   c = int(np.argmin(f[32, :, 0]))
-  along, across = calibrate.point_targets(np.array([[1.0, 0.0], [0.0, 1.0]]), config)
+  along, across = solve.point_targets(np.array([[1.0, 0.0], [0.0, 1.0]]), config)
   scale = 1 / np.sqrt(1 + 0.5 ** 2)  # config.channel_scale
   assert np.linalg.norm(along - f[32, c]) < 1e-6  # on its edge: 0, as on the chamfer map
   assert np.linalg.norm(across - f[32, c]) == pytest.approx(scale)  # 2 x 0.5 x scale
@@ -152,8 +153,8 @@ def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
   rays, _ = _ray_grid(np.arange(-40, 40.01, 0.2), np.arange(-24, -1.9, 0.4))
   points = rays * (1.7 / -rays[:, 1:2])  # flat ground 1.7 m below the sensor (y down)
   near = np.linalg.norm(points, axis=1) < 50
-  jump = classical.depth_discontinuity(points[near])[0]
-  unfiltered = classical.depth_discontinuity(points[near], max_ramp=1e9)[0]
+  jump = scan_edges.depth_discontinuity(points[near])[0]
+  unfiltered = scan_edges.depth_discontinuity(points[near], max_ramp=1e9)[0]
   relative = lambda j: np.mean(j > np.maximum(0.5, 0.1 * np.linalg.norm(points[near], axis=1)))
   assert relative(unfiltered) > 0.05  # ring-to-ring range steps look like jumps ...
   assert relative(jump) == 0.0  # ... but the opposite ring is nearer by as much: a slope
@@ -197,7 +198,7 @@ def test_rendered_scene_refinement_recovers_rotation():
   image, K, points, T_true = _rendered_scene()
   rng = np.random.default_rng(0)
   for _ in range(2):
-    T_init = classical.perturbation(rng, (1.5, 2.0), (0.05, 0.1)) @ T_true
+    T_init = starts.perturbation(rng, (1.5, 2.0), (0.05, 0.1)) @ T_true
     result = _calibrate(image, K, points, T_init)
     assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
     (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan[0], T_true)
@@ -260,7 +261,7 @@ def kitti_trials():
     T_true = s.T_cam0_scan.astype(np.float64)
     rng = np.random.default_rng(10 + f)
     for _ in range(TRIALS_PER_FRAME):
-      T_init = classical.perturbation(rng) @ T_true
+      T_init = starts.perturbation(rng) @ T_true
       result = _calibrate(s.images[0], s.intrinsics[0], s.points, T_init)
       assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
       rows.append(_errors(T_init, T_true) + _errors(result.T_cam_scan[0], T_true))
@@ -291,12 +292,12 @@ def test_kitti_refinement_does_not_degrade_translation(kitti_trials):
 
 
 def test_rig_search_frees_all_six_and_adds_shifted_starts():
-  config = classical.ClassicalConfig()
+  config = ClassicalConfig()
   rig = config.rig_search()
   assert all(free == "rot+xy" or free == "rot" for _, free in config.stages)  # t_z held
   assert [level for level, _ in rig.stages] == [level for level, _ in config.stages]
-  assert {free for _, free in rig.stages} == {"all"} and classical.FREE["all"] == (1,) * 6
-  assert len(classical.start_poses(config)) == 75 and len(classical.start_poses(rig)) == 243
+  assert {free for _, free in rig.stages} == {"all"} and FREE["all"] == (1,) * 6
+  assert len(starts.start_poses(config)) == 75 and len(starts.start_poses(rig)) == 243
   assert config.orientation_weight > 0 and rig.orientation_weight == 0  # the plain chamfer map
   assert dataclasses.replace(rig, stages=config.stages, start_steps=config.start_steps,
                              start_shift_steps=config.start_shift_steps,

@@ -9,11 +9,11 @@ normal equations (`align.gauss_newton.shared_gauss_newton`): a frame weighs by i
 frame with few depth edges in view simply adds little. Frames with fewer than
 `min_edge_points` edge points are left out of the solve (`Calibration.used`).
 
-The search is `align.classical`'s: a grid of start rotations about the guess (applied to every
+The search (`calib.starts`, `calib.config`): a grid of start rotations about the guess (applied to every
 frame alike), all refined in one batched, jitted call; staged levels and free parameters;
-the lowest pooled cost wins. A rig of `classical.RIG_FRAMES` frames or more in the solve also
+the lowest pooled cost wins. A rig of `RIG_FRAMES` frames or more in the solve also
 searches start shifts and solves the translation (`ClassicalConfig.rig_search`): enough frames
-pin it, and their halves can check it (`align.classical_check`). Image features and scan
+pin it, and their halves can check it (`calib.check`). Image features and scan
 edges are computed once per frame on the host; the iterations are one compiled program per
 (frame count, canvas, config), so a frame costs about what one frame's refinement costs.
 """
@@ -28,10 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax.align import classical
-from drs_vpt_jax.align.classical import FREE, FROZEN, ClassicalConfig
-from drs_vpt_jax.align.gauss_newton import PyramidLevel, shared_gauss_newton
+from drs_vpt_jax.align.gauss_newton import shared_gauss_newton
+from drs_vpt_jax.align.types import PyramidLevel
 from drs_vpt_jax.align.refine import level_intrinsics
+from drs_vpt_jax.calib import image_edges, scan_edges
+from drs_vpt_jax.calib.config import FREE, FROZEN, RIG_FRAMES, ClassicalConfig, check_inputs
+from drs_vpt_jax.calib.starts import start_poses
 
 
 class Frame(NamedTuple):
@@ -43,8 +45,8 @@ class Frame(NamedTuple):
 
 
 class FrameEdges(NamedTuple):
-  """What the solve sees of one frame (`classical.image_feature_maps`, `classical.edge_points`)."""
-  image_features: list[np.ndarray]  # per level [h, w, C] maps (`classical.image_feature_maps`)
+  """What the solve sees of one frame (`image_edges.image_feature_maps`, `scan_edges.edge_points`)."""
+  image_features: list[np.ndarray]  # per level [h, w, C] maps (`image_edges.image_feature_maps`)
   pixel_weights: list[np.ndarray]  # per level [h, w], 0 off the image
   points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
   point_weights: np.ndarray  # [M]
@@ -72,7 +74,7 @@ def _checked(frame: Frame, index: int | None) -> Frame:
   """The frame as float64 arrays (uint8 image), or ValueError naming the input and frame."""
   image, K, points, T_init = (np.asarray(x) for x in frame)
   try:
-    classical.check_inputs(image, K, points, T_init)
+    check_inputs(image, K, points, T_init)
   except ValueError as e:
     if index is None:
       raise
@@ -83,9 +85,9 @@ def _checked(frame: Frame, index: int | None) -> Frame:
 def frame_edges(frame: Frame, points: tuple[np.ndarray, ...], canvas: tuple[int, int],
                 config: ClassicalConfig) -> FrameEdges:
   """The image maps of one checked frame for the search `config` (on `canvas`) with its edge
-  points (`classical.edge_points`); `stacked` weighs them (the self-check reads their chamfer
+  points (`scan_edges.edge_points`); `stacked` weighs them (the self-check reads their chamfer
   channel)."""
-  feats, pix_w, _ = classical.image_feature_maps(frame.image, config, canvas)
+  feats, pix_w, _ = image_edges.image_feature_maps(frame.image, config, canvas)
   return FrameEdges(feats, pix_w, *points)
 
 
@@ -166,7 +168,7 @@ def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
     targets[f, :m] = point_targets(e.normals, config)
   targets = jnp.asarray(targets)
   levels = [PyramidLevel(targets, jnp.asarray(w),
-                         jnp.asarray(np.stack([classical.weighted(e.image_features[i], config)
+                         jnp.asarray(np.stack([image_edges.weighted(e.image_features[i], config)
                                                for e in edges])),
                          jnp.asarray(np.stack([e.pixel_weights[i] for e in edges])))
             for i in range(len(config.level_scales))]
@@ -178,7 +180,7 @@ def _solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[i
   """All starts through the batched engine: (T_stages [S, F, 4, 4], cost) of the best, or None."""
   P, levels = stacked(edges, config)
   T_init = np.stack([f.T_init for f in frames])
-  starts = classical.start_poses(config)[:, None] @ T_init
+  starts = start_poses(config)[:, None] @ T_init
   K = np.stack([f.K for f in frames])
   out = _solver(config, canvas)(jnp.asarray(starts, jnp.float32), jnp.asarray(P), levels,
                                 jnp.asarray(K, jnp.float32))
@@ -198,7 +200,7 @@ def correction_of(T: np.ndarray, T_init: np.ndarray) -> np.ndarray:
 def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig()
               ) -> Calibration:
   """Refine the extrinsic of F >= 1 frames from their nearby guesses (module docstring); with
-  `classical.RIG_FRAMES` frames or more in the solve, by `config.rig_search()`.
+  `RIG_FRAMES` frames or more in the solve, by `config.rig_search()`.
 
   Raises ValueError naming a bad input (and its frame). Never returns NaN: on failure the
   guesses are returned, failed = True and cost = inf.
@@ -206,13 +208,13 @@ def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig
   if not len(frames):
     raise ValueError("frames: give at least one image + scan pair")
   frames = [_checked(f, i if len(frames) > 1 else None) for i, f in enumerate(frames)]
-  canvas = tuple(int(max(s)) for s in zip(*(classical.canvas_hw(f.image.shape[:2],
+  canvas = tuple(int(max(s)) for s in zip(*(image_edges.canvas_hw(f.image.shape[:2],
                                                                  config.canvas_multiple)
                                             for f in frames)))
   # The edge points do not depend on the search (the rig search leaves their settings alone).
-  points = [classical.edge_points(f.points, f.T_init, f.K, f.image.shape[:2], config)
+  points = [scan_edges.edge_points(f.points, f.T_init, f.K, f.image.shape[:2], config)
             for f in frames]
-  if sum(len(p[0]) >= config.min_edge_points for p in points) >= classical.RIG_FRAMES:
+  if sum(len(p[0]) >= config.min_edge_points for p in points) >= RIG_FRAMES:
     config = config.rig_search()  # before the maps: its plain map needs no orientation channels
   edges = tuple(frame_edges(f, p, canvas, config) for f, p in zip(frames, points))
   return solve(frames, edges, canvas, config)

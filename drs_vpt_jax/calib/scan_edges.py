@@ -1,0 +1,100 @@
+"""Scan side: points on depth discontinuities (occluding contours) and their image normals."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import spatial
+
+from drs_vpt_jax.calib.config import ClassicalConfig
+from drs_vpt_jax.data.transforms import in_view
+from drs_vpt_jax.viz import project_scan
+
+
+def depth_discontinuity(points: np.ndarray, neighbours: int = 8, max_angle_deg: float = 1.0,
+                        max_ramp: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(range jump [N] (m) of each point to its farthest neighbouring viewing ray, 0 if none;
+  that neighbour's index [N], the point's own where none; the direction [N, 3] (unit, across
+  the rays) in which the range rises (`_range_gradient`): at a contour, its normal toward the
+  background, which one neighbour of a ring-sampled scan gives only to 45 degrees).
+
+  Rays are unit directions from the scan origin and neighbours their k nearest within
+  `max_angle_deg`. A jump to neighbour j counts only if j is adjacent (no nearer neighbour
+  within ~25 degrees of its direction, so a contour is one point wide) and the neighbour most
+  opposite to j is not nearer by `max_ramp` x jump or more: occluding contours and thin
+  objects (farther on both sides) pass, surfaces seen at grazing angles (range growing
+  steadily across the rays, e.g. distant ground) do not.
+  """
+  n = len(points)
+  rng = np.linalg.norm(points, axis=1)
+  rays = points / np.maximum(rng, 1e-9)[:, None]
+  k = min(neighbours + 1, n)
+  chord = 2 * np.sin(np.deg2rad(max_angle_deg) / 2)
+  _, idx = spatial.cKDTree(rays).query(rays, k, distance_upper_bound=chord)
+  idx = np.asarray(idx).reshape(n, k)[:, 1:]  # drop the point itself
+  missing = idx == n
+  idx = np.where(missing, np.arange(n)[:, None], idx)
+  raw = np.where(missing[..., None], 0.0, rays[idx] - rays[:, None])  # [N, k, 3]
+  dist = np.linalg.norm(raw, axis=-1)
+  offset = raw / np.maximum(dist, 1e-12)[..., None]
+  cos = np.einsum("nid,njd->nij", offset, offset)
+  cos = np.where(missing[:, None, :] | missing[:, :, None], 1.0, cos)
+  opposite = np.argmin(cos, -1)  # [N, k]
+  has_opposite = np.take_along_axis(cos, opposite[..., None], -1)[..., 0] < -0.5
+  # A neighbour behind a nearer one in about the same direction is not adjacent to the point.
+  shadowed = np.any((cos > 0.9) & (dist[:, None, :] < dist[:, :, None]) & ~missing[:, None, :], -1)
+  r_nb = rng[idx]
+  jump = r_nb - rng[:, None]
+  nearer = rng[:, None] - np.take_along_axis(r_nb, opposite, -1)
+  ok = ~missing & ~shadowed & has_opposite & (nearer < max_ramp * jump)
+  counted = np.where(ok, jump, 0.0)
+  best = np.argmax(counted, 1)
+  across = np.where(counted.max(1) > 0, idx[np.arange(n), best], np.arange(n))
+  return np.maximum(counted.max(1), 0.0), across, _range_gradient(rays, raw, np.maximum(jump, 0.0))
+
+
+def _range_gradient(rays: np.ndarray, raw: np.ndarray, rise: np.ndarray) -> np.ndarray:
+  """Unit direction [N, 3] across each ray in which the range rises: the least-squares g of
+  raw_k . g = rise_k over the neighbours (offsets raw [N, k, 3], 0 where none; rises [N, k]
+  >= 0), the ray's own direction held at 0 and a ridge of 1e-3 x the offsets' mean square
+  (0 where no neighbour or all on one line observes a direction). The normal equations weigh
+  the neighbours by how they surround the point, so a lopsided neighbourhood (one of two
+  equidistant diagonals of a scan's grid) does not tilt it, as a mean of directions would."""
+  scale = np.mean(np.sum(raw * raw, -1), 1)[:, None, None] + 1e-12  # [N, 1, 1]
+  A = np.einsum("nki,nkj->nij", raw, raw) + scale * (rays[:, :, None] * rays[:, None, :]
+                                                     + 1e-3 * np.eye(3))
+  g = np.linalg.solve(A, np.einsum("nki,nk->ni", raw, rise)[..., None])[..., 0]
+  return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+
+
+def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+                config: ClassicalConfig = ClassicalConfig()
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """(edge points [M, 3], weights [M] in (0, 1], contour normals [M, 2] (unit, image plane at
+  T_init: toward the background ray), jump [N] of all points), M <= max_points.
+
+  Discontinuities are computed among the points seen from T_init (plus a margin) only. The
+  contour lies between a foreground point and the background ray next to it (a LiDAR samples
+  it one beam spacing apart: 0.4 deg between KITTI's rows), so each edge point is moved
+  `contour_shift` of the way toward that ray, at its own range: else the points sit inside
+  the objects, and the image edges pull the pose by up to a beam spacing.
+  """
+  rng = np.linalg.norm(points, axis=1)
+  near, far = config.range_limits
+  seen = np.flatnonzero(in_view(points, T_init, K, image_hw, config.view_margin)
+                        & (rng > near) & (rng < far))
+  jump, across, toward = np.zeros(len(points)), np.arange(len(points)), np.zeros((len(points), 3))
+  if len(seen) > 1:
+    jump[seen], nb, toward[seen] = depth_discontinuity(points[seen], config.neighbours,
+                                                       config.max_neighbour_deg, config.max_ramp)
+    across[seen] = seen[nb]
+  edge = (jump > config.min_jump) & (jump > config.min_rel_jump * rng)
+  weight = np.where(edge, np.sqrt(np.minimum(jump, config.jump_cap) / config.jump_cap), 0.0)
+  order = np.argsort(-weight, kind="stable")[:min(config.max_points, int(edge.sum()))]
+  rays = points / np.maximum(rng, 1e-9)[:, None]
+  shifted = rays[order] + config.contour_shift * (rays[across[order]] - rays[order])
+  at_contour = shifted / np.linalg.norm(shifted, axis=1, keepdims=True) * rng[order, None]
+  step = (rays[order] + 1e-3 * toward[order]) * rng[order, None]  # 0.06 deg toward the background
+  pixels = lambda x: project_scan(x, T_init, K, image_hw)[0]
+  normal = pixels(step) - pixels(points[order])
+  normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+  return at_contour, weight[order], normal, jump
