@@ -49,7 +49,7 @@ def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 def kitti_frames(root: str) -> list[tuple]:
   """[(name, image, K, points, T_true)] of a KITTI object folder."""
-  from drs_vpt_jax.data import kitti
+  from drs_vpt_jax.data.readers import kitti
   source = kitti.KittiObject(root)
   return _frames([source[i] for i in range(len(source))])
 

@@ -52,7 +52,8 @@ def main():
   if args.one_core:
     os.sched_setaffinity(0, {0})
 
-  from drs_vpt_jax.data import kitti, pipeline, synthetic
+  from drs_vpt_jax.data import pipeline, synthetic
+  from drs_vpt_jax.data.readers import kitti
   from drs_vpt_jax.models.ptv3_host.prepare import ScanBuilder
   builder = ScanBuilder(num_tokens=5000)
   syn = synthetic.SyntheticScenes(synthetic.SyntheticConfig(num_views=2, image_hw=(224, 294)))

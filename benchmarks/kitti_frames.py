@@ -35,7 +35,7 @@ def main():
   args = parser.parse_args()
 
   from drs_vpt_jax.data.io import read_image, read_scan  # noqa: PLC0415
-  from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
+  from drs_vpt_jax.data.readers.kitti import read_calibration  # noqa: PLC0415
   from drs_vpt_jax.data.synthetic import RIGS  # noqa: PLC0415
   from drs_vpt_jax.registrar import Registrar  # noqa: PLC0415
 

@@ -50,7 +50,8 @@ from drs_vpt_jax import viz
 from drs_vpt_jax.data.io import read_image, read_scan
 from drs_vpt_jax.data.sample import BadSample, intrinsics_problem
 from drs_vpt_jax.models.ptv3_host.prepare import check_points
-from drs_vpt_jax.registration import Result, check_in_view, pose_record, verdict
+from drs_vpt_jax.registration import (Result, check_in_view, overlay_panel, pose_record, verdict,
+                                      write_pictures)
 from drs_vpt_jax.utils.paths import writable_folder
 
 
@@ -88,7 +89,7 @@ def read_pose(path: str) -> np.ndarray:
 def load_inputs(args):
   """The learned mode's (images [V, H, W, 3], intrinsics [V, 3, 3], scan [N, 3], reference
   T_cam_scan or None)."""
-  from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
+  from drs_vpt_jax.data.readers.kitti import read_calibration  # noqa: PLC0415
   if len(args.scan) != 1 or len(args.calib) > 1 or args.source:
     raise ValueError("--mode learned registers one --scan (with one --calib) to its --image "
                      "views; several frames or --source are for --mode classical")
@@ -146,7 +147,7 @@ def classical_frames(args) -> tuple[list, list]:
   reader's calibration), or the --scan/--image pairs (one --calib or --intrinsics for all, or
   one --calib per frame). The guess is --init-pose for every frame, else the reference."""
   from drs_vpt_jax.calib.solve import Frame  # noqa: PLC0415
-  from drs_vpt_jax.data.kitti import read_calibration  # noqa: PLC0415
+  from drs_vpt_jax.data.readers.kitti import read_calibration  # noqa: PLC0415
   guess = read_pose(args.init_pose) if args.init_pose else None
   if args.source:
     samples = source_frames(args)
@@ -271,9 +272,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "pose.json"), "w") as f:
     json.dump(record, f, indent=1)
-  paths = viz.write_pictures(args.out, result, T_ref)
+  paths = write_pictures(args.out, result, T_ref)
   if len(per_frame) > 1:
-    paths += [viz.save_png(os.path.join(args.out, f"overlay_frame_{k}.png"), viz.overlay_panel(r))
+    paths += [viz.save_png(os.path.join(args.out, f"overlay_frame_{k}.png"), overlay_panel(r))
               for k, r in enumerate(per_frame)]
   print(json.dumps({"pose": os.path.join(args.out, "pose.json"), "pictures": paths,
                     "failed": record["failed"], "errors": record.get("errors")}, indent=1))

@@ -1,5 +1,5 @@
 """Pictures: scan overlays coloured by depth or any per-point value, feature PCA images,
-side-by-side panels, PNG output, and the pictures of a registration (`register`'s).
+side-by-side panels, PNG output.
 
 NumPy and Pillow only (host side); inputs may be JAX or NumPy arrays.
 """
@@ -7,13 +7,9 @@ NumPy and Pillow only (host side); inputs may be JAX or NumPy arrays.
 from __future__ import annotations
 
 import os
-from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image, ImageDraw
-
-if TYPE_CHECKING:
-  from drs_vpt_jax.registration import Result
 
 # Anchor colours of a perceptually ordered near-to-far map (blue, cyan, green, yellow, red).
 _ANCHORS = np.array([[48, 18, 160], [30, 150, 230], [60, 210, 110], [240, 220, 40],
@@ -201,74 +197,3 @@ def colour_bar(height: int, value_range: tuple[float, float], label: str, width:
     draw.text((width + 7, min(y - 5, height + 4)), f"{hi - k * (hi - lo) / (ticks - 1):.1f}",
               fill=(0, 0, 0))
   return np.asarray(canvas)
-
-
-# ------------------------------------------------------------- a registration's pictures
-
-
-def _upscaled(result: Result, min_width: int) -> Result:
-  """The image enlarged by an integer factor to at least min_width pixels, K following."""
-  f = max(1, -(-min_width // result.image.shape[1]))
-  K = result.K.astype(np.float64).copy()
-  K[:2, :2] *= f
-  K[:2, 2] = (K[:2, 2] + 0.5) * f - 0.5
-  return result._replace(image=np.repeat(np.repeat(result.image, f, 0), f, 1), K=K)
-
-
-def overlay_panel(result: Result, min_width: int = 640) -> np.ndarray:
-  """The scan by depth on the image before and after refinement (one depth range)."""
-  result = _upscaled(result, min_width)
-  hw = result.image.shape[:2]
-  overlays, depth_range = [], None
-  for T in (result.T_init, result.T_final):
-    uv, z, valid = project_scan(result.voxels, T, result.K, hw, 1e-3)
-    if depth_range is None:
-      depth_range = (float(np.percentile(z[valid], 2)), float(np.percentile(z[valid], 98))
-                     ) if valid.any() else (0.0, 1.0)
-    overlays.append(overlay_points(result.image, uv, z, valid, radius=2,
-                                   value_range=depth_range, depth=z))
-  return panel(overlays, ["scan by depth, before refinement", "after refinement"])
-
-
-def write_pictures(out_dir: str, result: Result, T_ref: np.ndarray | None,
-                   min_width: int = 640) -> list[str]:
-  """overlay.png, similarity.png (a query point's feature similarity per level, ringed where
-  it projects under T_ref, else the result), features.png (PCA of the image and projected point
-  features per level), confidence.png in out_dir; the paths written."""
-  paths = [save_png(os.path.join(out_dir, "overlay.png"), overlay_panel(result, min_width))]
-  result = _upscaled(result, min_width)
-  hw = result.image.shape[:2]
-
-  # The query: a scan point seen near the image centre under the reference (else final) pose.
-  T_query = result.T_final if T_ref is None else T_ref
-  uv, z, valid = project_scan(result.voxels, T_query, result.K, hw, 1e-3)
-  centre = np.array([hw[1] / 2, hw[0] / 2])
-  score = np.where(valid, np.linalg.norm(uv - centre, axis=-1), np.inf)
-  q = int(np.argmin(score))
-  tiles, titles = [], []
-  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
-    heat = heatmap_rgb(similarity_map(fmap, fpts[q]), hw, value_range=(-1.0, 1.0))
-    tiles.append(mark(heat, tuple(uv[q])) if valid[q] else heat)
-    titles.append(f"level {i} ({fmap.shape[0]}x{fmap.shape[1]})")
-  paths.append(save_png(os.path.join(out_dir, "similarity.png"), panel(tiles, titles)))
-
-  tiles, titles = [], []
-  uv, z, valid = project_scan(result.voxels, result.T_final, result.K, hw, 1e-3)
-  for i, (fmap, fpts) in enumerate(zip(result.image_features, result.point_features)):
-    tiles.append(_resize(feature_pca_rgb(fmap), hw))
-    colours = feature_pca_rgb(fpts)
-    canvas = np.full(hw + (3,), 255, np.uint8)
-    for (u, v), c in zip(uv[valid].astype(int), colours[valid]):
-      canvas[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2] = c
-    tiles.append(canvas)
-    titles += [f"image features, level {i}", f"point features, level {i}"]
-  paths.append(save_png(os.path.join(out_dir, "features.png"), panel(tiles, titles)))
-
-  tiles = [heatmap_rgb(m, hw) for m in result.confidences.values()]
-  paths.append(save_png(os.path.join(out_dir, "confidence.png"),
-                        panel(tiles, list(result.confidences))))
-  return paths
-
-
-def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-  return np.asarray(Image.fromarray(rgb).resize((hw[1], hw[0]), Image.NEAREST))

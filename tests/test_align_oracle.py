@@ -8,10 +8,11 @@ import pytest
 
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align import oracle
-from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.align.refine import refine
 from drs_vpt_jax.align.residuals import l2_normalize
+from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.data import synthetic
+from drs_vpt_jax.models.heads.pyramid import level_pixel_maps
 
 # The synthetic training config's scenes (configs/mix.py): 112 x 154 images, an 8 x 11 grid.
 SCENES = synthetic.SyntheticConfig(num_views=1, image_hw=(112, 154), lidar_beams=16,
@@ -22,9 +23,10 @@ SEEDS = [synthetic.HELD_OUT_START + i for i in range(4)]  # rooms and streets, h
 def _oracle(seed):
   sample = synthetic.render_sample(seed, SCENES)
   depth, normals = synthetic.view0_geometry(seed, SCENES)
-  levels, maps = oracle.oracle_levels(depth, normals, sample.points,
-                                      sample.T_cam0_scan.astype(np.float64),
-                                      sample.intrinsics[0], (8, 11))
+  maps = level_pixel_maps((8, 11))
+  levels = oracle.oracle_levels(depth, normals, sample.points,
+                                sample.T_cam0_scan.astype(np.float64), sample.intrinsics[0],
+                                (8, 11), maps)
   return sample, levels, maps
 
 
@@ -79,4 +81,4 @@ def test_oracle_rejects_an_unknown_point_side():
   with pytest.raises(ValueError, match="point_side"):
     oracle.oracle_levels(sample.depth[0], np.zeros(sample.depth.shape[1:] + (3,)),
                          sample.points, sample.T_cam0_scan, sample.intrinsics[0], (8, 11),
-                         point_side="pixels")
+                         level_pixel_maps((8, 11)), point_side="pixels")

@@ -2,7 +2,6 @@
 edge and on depth jumps, a rendered scene, bad input, and refinement on the real KITTI frames."""
 
 import dataclasses
-import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 from drs_vpt_jax import geometry as geo, viz
 from drs_vpt_jax.calib import image_edges, scan_edges, solve, starts
 from drs_vpt_jax.calib.config import FREE, ClassicalConfig
-from drs_vpt_jax.data import kitti
+from drs_vpt_jax.data.readers import kitti
 from conftest import realdata, require_realdata  # noqa: E402
 
 REAL = realdata("kitti_object")

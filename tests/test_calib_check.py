@@ -35,7 +35,7 @@ def test_frames_whose_halves_disagree_are_rejected():
 
   from drs_vpt_jax.calib import check, solve, starts
   from drs_vpt_jax.calib.config import ClassicalConfig
-  from drs_vpt_jax.data import kitti
+  from drs_vpt_jax.data.readers import kitti
   from conftest import require_realdata
   real = os.path.dirname(require_realdata("kitti_object_more"))
   samples = [kitti.KittiObject(os.path.join(real, "kitti_object_more"))[i] for i in range(3)]

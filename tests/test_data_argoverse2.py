@@ -10,7 +10,7 @@ from PIL import Image
 from pyarrow import feather
 from scipy.spatial.transform import Rotation
 
-from drs_vpt_jax.data.argoverse2 import Argoverse2
+from drs_vpt_jax.data.readers.argoverse2 import Argoverse2
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
 from projection import pixel

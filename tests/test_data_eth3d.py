@@ -10,7 +10,7 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from colmap_text import write_model
-from drs_vpt_jax.data.eth3d import ETH3D, read_meshlab_project
+from drs_vpt_jax.data.readers.eth3d import ETH3D, read_meshlab_project
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
 from drs_vpt_jax.utils.o3d import import_open3d

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from drs_vpt_jax.data import generic
+from drs_vpt_jax.data.readers import generic
 from drs_vpt_jax.data.sample import BadSample
 
 

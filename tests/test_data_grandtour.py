@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from drs_vpt_jax.data.grandtour import GrandTour, T_frame_base
+from drs_vpt_jax.data.readers.grandtour import GrandTour, T_frame_base
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
 from projection import brightest, pixel

@@ -12,8 +12,8 @@ from scipy.spatial import cKDTree
 from drs_vpt_jax.data import depth_maps
 from drs_vpt_jax.data.depth_maps import MapConfig, VoxelMap, back_project, warp_depth
 from drs_vpt_jax.data.sample import BadSample
-from drs_vpt_jax.data.sevenscenes import SevenScenes
-from drs_vpt_jax.data.twelvescenes import TwelveScenes
+from drs_vpt_jax.data.readers.sevenscenes import SevenScenes
+from drs_vpt_jax.data.readers.twelvescenes import TwelveScenes
 from conftest import realdata, require_realdata  # noqa: E402
 
 REAL = realdata("7scenes_redkitchen")

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from drs_vpt_jax.data import kitti
+from drs_vpt_jax.data.readers import kitti
 from drs_vpt_jax.data.sample import BadSample
 from conftest import needs_realdata, realdata, require_realdata  # noqa: E402
 

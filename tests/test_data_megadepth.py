@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from drs_vpt_jax.data.megadepth import MegaDepth
+from drs_vpt_jax.data.readers.megadepth import MegaDepth
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
 from colmap_text import write_model
@@ -108,7 +108,7 @@ def test_bad_input_names_the_problem(tmp_path):
 
 
 def test_shared_point_covisibility_equals_brute_force():
-  from drs_vpt_jax.data.colmap import SfMModel
+  from drs_vpt_jax.data.readers.colmap import SfMModel
   rng = np.random.default_rng(0)
   model = SfMModel.__new__(SfMModel)  # the arrays alone, as a reconstruction leaves them
   model.names, model.xyz = [str(i) for i in range(7)], np.zeros((40, 3))

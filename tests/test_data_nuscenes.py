@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from drs_vpt_jax.data.nuscenes import NuScenes, nuscenes_pose, quat_wxyz_to_matrix
+from drs_vpt_jax.data.readers.nuscenes import NuScenes, nuscenes_pose, quat_wxyz_to_matrix
 from drs_vpt_jax.data.sample import BadSample
 
 VERSION = "v1.0-test"

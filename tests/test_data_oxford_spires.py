@@ -12,7 +12,7 @@ import yaml
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from drs_vpt_jax.data.oxford_spires import OxfordSpires, _coarsest
+from drs_vpt_jax.data.readers.oxford_spires import OxfordSpires, _coarsest
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
 from drs_vpt_jax.utils.o3d import import_open3d

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from colmap_text import write_model
 from drs_vpt_jax.data.sample import BadSample
-from drs_vpt_jax.data.scannetpp import ScanNetPP
+from drs_vpt_jax.data.readers.scannetpp import ScanNetPP
 from drs_vpt_jax.data.sources import make_source
 from drs_vpt_jax.utils.o3d import import_open3d
 from projection import brightest, pixel

@@ -5,7 +5,6 @@ import os
 import shutil
 
 import numpy as np
-import pytest
 
 from drs_vpt_jax.data import scene_cache, synthetic
 from drs_vpt_jax.data.sources import make_source

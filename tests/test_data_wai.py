@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
-from drs_vpt_jax.data.wai import Wai
+from drs_vpt_jax.data.readers.wai import Wai
 
 OpenEXR = pytest.importorskip("OpenEXR")
 HW = (48, 64)

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from drs_vpt_jax.data.sample import BadSample
 from drs_vpt_jax.data.sources import make_source
-from drs_vpt_jax.data.wildrgbd import WildRGBD
+from drs_vpt_jax.data.readers.wildrgbd import WildRGBD
 
 HW = (48, 64)
 K = np.array([[55.0, 0, 32.0], [0, 55.0, 24.0], [0, 0, 1]])

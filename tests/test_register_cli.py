@@ -136,7 +136,7 @@ def test_classical_mode_refines_one_frame_but_does_not_accept_it_by_default(tmp_
   """One frame is refined (its stages in T_levels), but by default a result needs three
   frames: rejected, the start written back, exit 3, and the user told what to do."""
   from drs_vpt_jax.calib import starts
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
   delta = starts.perturbation(np.random.default_rng(3))  # 1-2 deg, 10-20 cm
   np.savetxt(tmp_path / "guess.txt", delta @ T_true)
@@ -174,7 +174,7 @@ def test_failed_registration_exits_3_and_says_so(tmp_path, tiny_checkpoint, caps
 
 
 def test_classical_scan_behind_the_camera_exits_2_before_writing(tmp_path, capsys):
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(FRAME["calib"], 2)
   sweep = np.fromfile(FRAME["scan"], np.float32).reshape(-1, 4)[:, :3]
   ahead = sweep[sweep @ T_true[2, :3] + T_true[2, 3] > 1.0]  # the half the camera looks at
@@ -189,7 +189,7 @@ def test_classical_scan_behind_the_camera_exits_2_before_writing(tmp_path, capsy
 
 def test_classical_scan_without_depth_edges_exits_2_before_writing(tmp_path, capsys):
   """A flat wall 10 m ahead fills the image but has no depth discontinuity."""
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(FRAME["calib"], 2)
   x, y = np.meshgrid(np.linspace(-12, 12, 200), np.linspace(-4, 4, 80))
   wall_cam = np.stack([x.ravel(), y.ravel(), np.full(x.size, 10.0)], 1)
@@ -216,7 +216,7 @@ def test_intrinsics_values_reach_their_check(tmp_path, tiny_checkpoint, capsys, 
 def test_classical_start_it_cannot_improve_is_returned_unchanged(tmp_path, capsys):
   """At the true calibration the chamfer cost cannot fall by the 5 % the self-check asks:
   rejected, the start written back unchanged, exit 3, the reason on the terminal."""
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(FRAME["calib"], 2)
   np.savetxt(tmp_path / "guess.txt", T_true)
   out = tmp_path / "classical"
@@ -231,7 +231,7 @@ def test_classical_verdict_reports_what_one_frame_does_not_constrain(tmp_path):
   """Accepted from one frame (--min-frames 1): its edges leave directions unconstrained (here,
   measured: roll and t_z); they are named, and the result's move along them is taken back."""
   from drs_vpt_jax.calib import starts
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(STREET["calib"], 2)
   np.savetxt(tmp_path / "guess.txt", starts.perturbation(np.random.default_rng(3)) @ T_true)
   out = tmp_path / "classical"
@@ -254,7 +254,7 @@ def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
   """The three kitti_object_more frames share one calibration: from one perturbed guess they
   are solved together (--source), one correction for all, each frame's errors and overlay."""
   from drs_vpt_jax.calib import starts
-  from drs_vpt_jax.data.kitti import read_calibration
+  from drs_vpt_jax.data.readers.kitti import read_calibration
   _, T_true = read_calibration(os.path.join(MORE, "training", "calib", "000003.txt"), 2)
   np.savetxt(tmp_path / "guess.txt", starts.perturbation(np.random.default_rng(3)) @ T_true)
   out = tmp_path / "rig"

@@ -6,7 +6,7 @@ on features computed from a rendered scene's geometry instead of the network's. 
   - the rendered view's inverse depth and camera-frame normal at image resolution, blurred by a
     Gaussian as wide as the level's cell (band-limited, so that a cell grid holds it);
   - image side: that map read at each cell's image position a d + b
-    (`heads.pyramid.level_pixel_maps`) by bilinear interpolation (NumPy, independent of
+    (`models.heads.pyramid.level_pixel_maps`, passed in) by bilinear interpolation (NumPy, independent of
     `geometry.map_intrinsics`);
   - point side, `point_side="cells"`: the cell grid itself read where each scan point's true
     pixel u = pi(K, T_gt P) falls on it, (u - b) / a (NumPy): every residual is exactly 0 at
@@ -24,7 +24,6 @@ import numpy as np
 from scipy import ndimage
 
 from drs_vpt_jax.align.types import PyramidLevel
-from drs_vpt_jax.models.heads.pyramid import level_pixel_maps
 
 PixelMaps = list[tuple[tuple[float, float], tuple[float, float]]]
 
@@ -44,14 +43,15 @@ def _read(features: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarra
 
 def oracle_levels(depth: np.ndarray, normals_cam: np.ndarray, points: np.ndarray,
                   T_cam_scan: np.ndarray, K: np.ndarray, grid_hw: tuple[int, int],
-                  levels: int = 3, patch: int = 14, depth_scale: float = 2.0,
-                  point_side: str = "cells") -> tuple[list[PyramidLevel], PixelMaps]:
-  """One element's oracle pyramid, batched [1, ...] for `refine`, and its pixel maps.
+                  maps: PixelMaps, depth_scale: float = 2.0, point_side: str = "cells"
+                  ) -> list[PyramidLevel]:
+  """One element's oracle pyramid, batched [1, ...] for `refine`.
 
   depth [H, W] z-depth (0: nothing hit) and normals_cam [H, W, 3] (camera frame) of view 0 at
   image resolution; points [N, 3] in the scan frame; T_cam_scan the truth [4, 4]; K [3, 3];
-  grid_hw the patch grid. Level l has grid_hw * 2^(l + 1) cells (the DPT path it reads).
-  Points out of view at the truth get weight 0.
+  grid_hw the patch grid; maps the model's level pixel maps for it
+  (`models.heads.pyramid.level_pixel_maps`, coarse to fine). Level l has grid_hw * 2^(l + 1)
+  cells (the DPT path it reads). Points out of view at the truth get weight 0.
   """
   if point_side not in ("cells", "image"):
     raise ValueError(f"point_side must be 'cells' or 'image', got {point_side!r}")
@@ -61,7 +61,6 @@ def oracle_levels(depth: np.ndarray, normals_cam: np.ndarray, points: np.ndarray
   h, w = depth.shape
   seen = ((p[:, 2] > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0)
           & (uv[:, 1] <= h - 1)).astype(np.float32)
-  maps = level_pixel_maps(grid_hw, levels, patch)
   f32 = lambda x: jnp.asarray(x, jnp.float32)[None]
   out = []
   for level, ((ax, ay), (bx, by)) in enumerate(maps):
@@ -72,4 +71,4 @@ def oracle_levels(depth: np.ndarray, normals_cam: np.ndarray, points: np.ndarray
     points_at = (_read(cells, (uv[:, 1] - by) / ay, (uv[:, 0] - bx) / ax)
                  if point_side == "cells" else _read(blurred, uv[:, 1], uv[:, 0]))
     out.append(PyramidLevel(f32(points_at), f32(seen), f32(cells), f32(np.ones(cells.shape[:2]))))
-  return out, maps
+  return out

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from drs_vpt_jax.data.depth_maps import back_project, save_atomic
-from drs_vpt_jax.data.sample import make_sample, relative_to_view0
+from drs_vpt_jax.data.sample import relative_to_view0, views_sample
 from drs_vpt_jax.data.transforms import voxel_downsample
 
 THRESHOLD = 0.25
@@ -173,16 +173,17 @@ class CovisibleSets:
     return self.scene.sample([self.frames[k] for k in chosen])
 
 
-def scan_depth(sample, long_side: int = 224) -> tuple[np.ndarray, np.ndarray]:
-  """(z-buffer [h, w] of the sample's scan in camera 0 at the covisibility grid, its K)."""
-  h, w = sample.image_hw
+def scan_depth(scan, long_side: int = 224) -> tuple[np.ndarray, np.ndarray]:
+  """(z-buffer [h, w] of a reader's `Scan` (readers.base: points, T_cam_scan, its camera's K
+  and image size) in that camera at the covisibility grid, the grid's K)."""
+  h, w = scan.image_hw
   step = max(1, int(np.ceil(max(h, w) / long_side)))
-  K = sample.intrinsics[0].astype(np.float64).copy()
+  K = np.asarray(scan.K, np.float64).copy()
   K[:2, :2] /= step
   K[:2, 2] = (K[:2, 2] - step // 2) / step
   hw = (-(-h // step), -(-w // step))
-  T = sample.T_cam0_scan.astype(np.float64)
-  cam = sample.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+  T = np.asarray(scan.T_cam_scan, np.float64)
+  cam = np.asarray(scan.points, np.float64) @ T[:3, :3].T + T[:3, 3]
   cam = cam[cam[:, 2] > 0.1]
   u = np.round(cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2]).astype(np.int64)
   v = np.round(cam[:, 1] / cam[:, 2] * K[1, 1] + K[1, 2]).astype(np.int64)
@@ -216,9 +217,10 @@ def group_cache(folder: str, group: str) -> str:
 
 def group_matrix(source, items: list[int], cache: str | None = None, long_side: int = 224,
                  window: int | None = None) -> np.ndarray:
-  """[F, F] overlaps of a group's single-view items (their scans as depth, `world_pose`)."""
+  """[F, F] overlaps of a group's items of a sequence reader (readers.base.Sequence: their
+  scans as depth, no image read; `world_pose`)."""
   def load(k):
-    depth, K = scan_depth(source[items[k]], long_side)
+    depth, K = scan_depth(source.scan(items[k]), long_side)
     return depth, K, source.world_pose(items[k])
   return covisibility_matrix(len(items), load, cache, long_side, window)
 
@@ -232,8 +234,8 @@ def groups(source) -> dict[str, list[int]]:
 
 
 class CovisibleItems:
-  """Random-access source of N-view samples of a single-view source with `group(i)` (a
-  sequence and camera, items in time order) and `world_pose(i)` (T_world_cam): item i, then a
+  """Random-access source of N-view samples of a sequence reader (readers.base.Sequence: items
+  grouped by `group(i)`, a sequence and camera in time order; `world_pose(i)`): item i, then a
   depth-first walk from it over its group's covisible items that also see at least 25 % of item
   i's scan, the scan item i's own (the reference scan of the paper's multi-view sampling).
   Matrices are cached per group in `folder` (`cache_folder`)."""
@@ -262,13 +264,6 @@ class CovisibleItems:
 
   def __getitem__(self, i: int):
     chosen = self.views(i)
-    samples = [self.source[j] for j in chosen]
-    s = samples[0]
-    return make_sample(images=np.concatenate([x.images for x in samples]),
-                       intrinsics=np.concatenate([x.intrinsics for x in samples]),
-                       T_cam0_cami=relative_to_view0(np.stack([self.source.world_pose(j)
-                                                               for j in chosen])),
-                       points=s.points, T_cam0_scan=s.T_cam0_scan, is_metric=s.is_metric,
-                       dataset=s.dataset, scene=s.scene,
-                       frames=sum((x.frames for x in samples), ()), scan_id=s.scan_id,
-                       intensity=s.intensity)
+    return views_sample([self.source.image_view(j) for j in chosen], self.source.scan(chosen[0]),
+                        relative_to_view0(np.stack([self.source.world_pose(j) for j in chosen])),
+                        self.source.dataset)

@@ -198,6 +198,16 @@ def read_image(path: str, dataset: str) -> np.ndarray:
     raise BadSample(f"{dataset}: cannot read image {path}: {e}") from e
 
 
+def read_image_hw(path: str, dataset: str) -> tuple[int, int]:
+  """(H, W) of an image from its header (no pixels decoded)."""
+  from PIL import Image, UnidentifiedImageError  # noqa: PLC0415
+  try:
+    with Image.open(need(path, dataset)) as im:
+      return im.height, im.width
+  except (UnidentifiedImageError, OSError) as e:
+    raise BadSample(f"{dataset}: cannot read image {path}: {e}") from e
+
+
 def read_depth_png(path: str, dataset: str, scale: float = 1000.0,
                    invalid: tuple[int, ...] = (0, 65535)) -> np.ndarray:
   """uint16 depth PNG -> float32 metres [H, W], 0 where invalid."""

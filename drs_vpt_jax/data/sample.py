@@ -25,6 +25,7 @@ sample; pipelines configured to skip count such samples instead.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -150,3 +151,34 @@ def relative_to_view0(T_world_cami: np.ndarray) -> np.ndarray:
   """[V, 4, 4] camera-to-world poses -> T_cam0_cami (view 0 becomes the identity)."""
   T = np.asarray(T_world_cami, np.float64)
   return np.linalg.inv(T[0])[None] @ T
+
+
+# ------------------------------------------- a sequence reader's parts (readers/base.py)
+
+
+class ImageView(NamedTuple):
+  """One item's camera image; no scan read."""
+  image: np.ndarray  # uint8 [H, W, 3] (pinhole: undistorted where the camera is not)
+  K: np.ndarray  # [3, 3] at the image's resolution
+  frame: str  # the view's id in Sample.frames
+
+
+class Scan(NamedTuple):
+  """One item's scan and the camera it is registered to; no pixels read."""
+  points: np.ndarray  # float32 [N, 3] in the scan's frame
+  T_cam_scan: np.ndarray  # [4, 4] scan frame -> the item's camera
+  K: np.ndarray  # [3, 3] that camera's (as ImageView.K)
+  image_hw: tuple[int, int]  # its image size, from the calibration or the image's header
+  scene: str
+  scan_id: str
+  intensity: np.ndarray | None = None  # float32 [N]
+
+
+def views_sample(views: Sequence[ImageView], scan: Scan, T_cam0_cami: np.ndarray, dataset: str
+                 ) -> Sample:
+  """The metric Sample of views (view 0 the scan's camera) and a scan."""
+  return make_sample(images=np.stack([v.image for v in views]),
+                     intrinsics=np.stack([v.K for v in views]), T_cam0_cami=T_cam0_cami,
+                     points=scan.points, T_cam0_scan=scan.T_cam_scan, is_metric=True,
+                     dataset=dataset, scene=scan.scene, frames=tuple(v.frame for v in views),
+                     scan_id=scan.scan_id, intensity=scan.intensity)

@@ -33,10 +33,13 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping
 
-from drs_vpt_jax.data import argoverse2, covisibility, eth3d, generic, grandtour, kitti
-from drs_vpt_jax.data import megadepth, nuscenes
-from drs_vpt_jax.data import oxford_spires, pandaset, sevenscenes, synthetic, twelvescenes, wai
-from drs_vpt_jax.data import scannetpp, scene_cache, wildrgbd
+from drs_vpt_jax.data import covisibility
+from drs_vpt_jax.data.readers import argoverse2, eth3d, generic, grandtour, kitti
+from drs_vpt_jax.data.readers import megadepth, nuscenes
+from drs_vpt_jax.data import synthetic
+from drs_vpt_jax.data.readers import oxford_spires, pandaset, sevenscenes, twelvescenes, wai
+from drs_vpt_jax.data import scene_cache
+from drs_vpt_jax.data.readers import scannetpp, wildrgbd
 
 
 def _synthetic(scenes: Mapping | None = None, split: str = "train", size: int = 100_000,

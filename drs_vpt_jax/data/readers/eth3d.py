@@ -27,10 +27,10 @@ import xml.etree.ElementTree as ElementTree
 
 import numpy as np
 
-from drs_vpt_jax.data.colmap import SfMModel
+from drs_vpt_jax.data.readers.colmap import SfMModel
 from drs_vpt_jax.data.depth_maps import DEFAULT_CACHE_DIR, fuse_cached
 from drs_vpt_jax.data.io import need, read_scan
-from drs_vpt_jax.data.memo import Memo
+from drs_vpt_jax.data.readers.memo import Memo
 from drs_vpt_jax.data.sample import BadSample, Sample, make_sample, relative_to_view0
 
 DATASET = "eth3d"

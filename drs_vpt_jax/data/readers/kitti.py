@@ -24,9 +24,10 @@ import os
 
 import numpy as np
 
-from drs_vpt_jax.data.io import read_bin_scan, read_image, read_key_values
-from drs_vpt_jax.data.memo import Memo
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.io import read_bin_scan, read_image, read_image_hw, read_key_values
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.readers.memo import Memo
+from drs_vpt_jax.data.sample import BadSample, ImageView, Sample, Scan, make_sample
 
 DATASET = "kitti"
 
@@ -90,8 +91,10 @@ def _pair(image_path: str, scan_path: str, K: np.ndarray, T_cam_scan: np.ndarray
                      intensity=intensity)
 
 
-class KittiOdometry(Memo):
+class KittiOdometry(Memo, Sequence):
   """Random-access source of (frame, camera) pairs of the listed sequences."""
+
+  dataset = DATASET
 
   def __init__(self, root: str, sequences: tuple[str, ...] = ("09", "10"),
                cameras: tuple[int, ...] = (2, 3)):
@@ -111,14 +114,24 @@ class KittiOdometry(Memo):
   def __len__(self) -> int:
     return len(self.index)
 
-  def __getitem__(self, i: int) -> Sample:
+  def _image_path(self, i: int) -> str:
     seq, frame, cam = self.index[i]
-    base = os.path.join(self.root, "sequences", seq)
+    return os.path.join(self.root, "sequences", seq, f"image_{cam}", frame + ".png")
+
+  def image_view(self, i: int) -> ImageView:
+    seq, frame, cam = self.index[i]
+    K = rectified_camera(self.calib[seq][f"P{cam}"])[0]
+    return ImageView(read_image(self._image_path(i), DATASET), K, f"image_{cam}/{frame}")
+
+  def scan(self, i: int) -> Scan:
+    """The Velodyne sweep; the image size from the PNG's header."""
+    seq, frame, cam = self.index[i]
     calib = self.calib[seq]
     K, T_camc_cam0 = rectified_camera(calib[f"P{cam}"])
-    return _pair(os.path.join(base, f"image_{cam}", frame + ".png"),
-                 os.path.join(base, "velodyne", frame + ".bin"), K,
-                 T_camc_cam0 @ _homogeneous(calib["Tr"]), seq, f"image_{cam}/{frame}")
+    points, intensity = read_bin_scan(
+        os.path.join(self.root, "sequences", seq, "velodyne", frame + ".bin"), DATASET)
+    return Scan(points, T_camc_cam0 @ _homogeneous(calib["Tr"]), K,
+                read_image_hw(self._image_path(i), DATASET), seq, f"{seq}/{frame}", intensity)
 
   def group(self, i: int) -> str:
     """Item i's group, "<sequence>/image_<camera>" (multi-view samples stay in one)."""

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from drs_vpt_jax.data.io import need, read_image, require
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 
 DATASET = "argoverse2"
 RING_CAMERAS = ("ring_front_center", "ring_front_left", "ring_front_right", "ring_side_left",
@@ -73,13 +74,15 @@ class _Log:
   T_up_ego: np.ndarray  # [4, 4] egovehicle -> up_lidar
 
 
-class Argoverse2:
+class Argoverse2(Sequence):
   """Random-access source of `Sample`s, one per synchronised (sweep, camera) pair.
 
   root: a split folder of the release. logs: log ids (default every log folder in root).
   cameras: any of RING_CAMERAS (and the stereo cameras). scan_frame: "ego" or "up_lidar".
   motion_compensate: False takes the image as taken at the sweep time (drops the city poses).
   """
+
+  dataset = DATASET
 
   def __init__(self, root: str, logs: tuple[str, ...] | None = None, *,
                cameras: tuple[str, ...] = ("ring_front_center",), max_gap_ms: float = 25.0,
@@ -152,8 +155,20 @@ class Argoverse2:
       raise ValueError(f"{DATASET}: camera poses need motion_compensate=True (the city poses)")
     return self._items[i][5]
 
-  def scan(self, log: _Log, t_lidar: int) -> tuple[np.ndarray, np.ndarray]:
-    """(points [K, 3] float32 in `scan_frame`, intensity [K]) of one sweep."""
+  def image_view(self, i: int) -> ImageView:
+    log_index, _, cam, t_cam, _, _ = self._items[i]
+    log = self._logs[log_index]
+    path = os.path.join(log.path, "sensors", "cameras", cam, f"{t_cam}.jpg")
+    image = read_image(path, DATASET)
+    if image.shape[:2] != log.image_hw[cam]:
+      raise BadSample(f"{DATASET}: image {path} is {image.shape[:2]}, intrinsics.feather says "
+                      f"{log.image_hw[cam]}")
+    return ImageView(image, log.K[cam], f"{cam}/{t_cam}")
+
+  def scan(self, i: int) -> Scan:
+    """The sweep in `scan_frame`, T_cam_scan motion-compensated, intensity 0-255."""
+    log_index, t_lidar, cam, _, T_cam_scan, _ = self._items[i]
+    log = self._logs[log_index]
     path = os.path.join(log.path, "sensors", "lidar", f"{t_lidar}.feather")
     table = read_table(path, ("x", "y", "z", "intensity"))
     points = table[["x", "y", "z"]].to_numpy(np.float64)
@@ -161,21 +176,5 @@ class Argoverse2:
       raise BadSample(f"{DATASET}: sweep {path} holds no points")
     if self.scan_frame == "up_lidar":
       points = points @ log.T_up_ego[:3, :3].T + log.T_up_ego[:3, 3]
-    return points.astype(np.float32), table["intensity"].to_numpy(np.float32)
-
-  def __getitem__(self, i: int) -> Sample:
-    """Sample: images [1, H, W, 3], intrinsics [1, 3, 3], points [K, 3] (`scan_frame`),
-    T_cam0_scan [4, 4] (motion-compensated), intensity [K] (0-255)."""
-    log_index, t_lidar, cam, t_cam, T_cam_scan, _ = self._items[i]
-    log = self._logs[log_index]
-    path = os.path.join(log.path, "sensors", "cameras", cam, f"{t_cam}.jpg")
-    image = read_image(path, DATASET)
-    if image.shape[:2] != log.image_hw[cam]:
-      raise BadSample(f"{DATASET}: image {path} is {image.shape[:2]}, intrinsics.feather says "
-                      f"{log.image_hw[cam]}")
-    points, intensity = self.scan(log, t_lidar)
-    return make_sample(images=image[None], intrinsics=log.K[cam][None],
-                       T_cam0_cami=np.eye(4)[None], points=points, T_cam0_scan=T_cam_scan,
-                       is_metric=True, dataset=DATASET, scene=log.name,
-                       frames=(f"{cam}/{t_cam}",), scan_id=f"{log.name}/{t_lidar}",
-                       intensity=intensity)
+    return Scan(points.astype(np.float32), T_cam_scan, log.K[cam], log.image_hw[cam], log.name,
+                f"{log.name}/{t_lidar}", table["intensity"].to_numpy(np.float32))

@@ -39,10 +39,11 @@ from scipy.spatial import cKDTree
 
 from drs_vpt_jax.data.depth_maps import DEFAULT_CACHE_DIR, fuse_cached
 from drs_vpt_jax.data.io import need, read_image, read_scan, require
-from drs_vpt_jax.data.memo import Memo
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.readers.memo import Memo
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import in_view, interpolate_pose, nearest, quat_to_matrix
-from drs_vpt_jax.data.undistort import Undistortion, undistortion
+from drs_vpt_jax.data.readers.undistort import Undistortion, undistortion
 
 DATASET = "oxford_spires"
 CAMERAS = {"cam0": "cam_front", "cam1": "cam_left", "cam2": "cam_right"}
@@ -132,12 +133,14 @@ def _coarsest(names: list[str], voxel: float) -> str:
   return max(fitting, key=size) if fitting else min(names, key=size)
 
 
-class OxfordSpires(Memo):
+class OxfordSpires(Memo, Sequence):
   """Random-access source of `Sample`s (module docstring).
 
   root: the dataset folder (sequences/, ground_truth_map/). calibration: a sensor.yaml.
   sequences: names under root/sequences (default all). cameras: of "cam0", "cam1", "cam2".
   """
+
+  dataset = DATASET
 
   def __init__(self, root: str, calibration: str, sequences: tuple[str, ...] | None = None, *,
                cameras: tuple[str, ...] = ("cam0",), mode: str = "sweep",
@@ -274,17 +277,21 @@ class OxfordSpires(Memo):
                                          f"{self.map_voxel:g}.npy")
     return fuse_cached(lambda: [read_scan(path, DATASET)[0]], self.map_voxel, cache)
 
-  def __getitem__(self, i: int) -> Sample:
-    """Sample: a pinhole image [1, H, W, 3] and K, points [K, 3] (the cloud's frame, or the map
-    frame in map mode), T_cam0_scan [4, 4]."""
+  def image_view(self, i: int) -> ImageView:
+    seq, cam, t_image, _ = self._items[i]
+    return ImageView(*self.image(seq, cam, t_image), f"{cam}/{t_image}")
+
+  def scan(self, i: int) -> Scan:
+    """The undistorted cloud nearest the image (the cloud's frame) or, in map mode, the TLS
+    map's crop around the camera (the map frame)."""
     seq, cam, t_image, t_other = self._items[i]
-    image, K = self.image(seq, cam, t_image)
+    K, hw = self._undistortion(cam).K, self.cameras[cam].hw  # the pinhole keeps the size
     if self.mode == "sweep":
       path = self._folder(seq, "processed", "vilens-slam", "undist-clouds",
                           f"cloud_{t_other // 10**9}_{t_other % 10**9:09d}.pcd")
       points, T, scan_id = read_scan(path, DATASET)[0], self.T_cam_cloud[cam], f"{seq}/{t_other}"
       if self.frustum_margin is not None:
-        points = points[in_view(points, T, K, image.shape[:2], self.frustum_margin)]
+        points = points[in_view(points, T, K, hw, self.frustum_margin)]
         if len(points) == 0:
           raise BadSample(f"{DATASET}: no point of {path} in the {cam} frustum")
     else:
@@ -295,6 +302,4 @@ class OxfordSpires(Memo):
         raise BadSample(f"{DATASET}: no map point within {self.crop_radius} m of {seq} "
                         f"{cam} at {t_image}")
       scan_id = f"{seq}/map"
-    return make_sample(images=image[None], intrinsics=K[None], T_cam0_cami=np.eye(4)[None],
-                       points=points, T_cam0_scan=T, is_metric=True, dataset=DATASET,
-                       scene=seq, frames=(f"{cam}/{t_image}",), scan_id=scan_id)
+    return Scan(points, T, K, hw, seq, scan_id)

@@ -29,13 +29,13 @@ from collections import Counter
 
 import numpy as np
 
-from drs_vpt_jax.data.colmap import SfMModel
+from drs_vpt_jax.data.readers.colmap import SfMModel
 from drs_vpt_jax.data.depth_maps import DEFAULT_CACHE_DIR, fuse_cached
 from drs_vpt_jax.data.io import need, read_scan
-from drs_vpt_jax.data.memo import Memo
+from drs_vpt_jax.data.readers.memo import Memo
 from drs_vpt_jax.data.raycast import mesh_scene, z_depth
 from drs_vpt_jax.data.sample import BadSample, Sample, make_sample, relative_to_view0
-from drs_vpt_jax.data.undistort import undistortion
+from drs_vpt_jax.data.readers.undistort import undistortion
 
 DATASET = "scannetpp"
 MESH = os.path.join("scans", "mesh_aligned_0.05.ply")

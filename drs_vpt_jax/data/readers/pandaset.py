@@ -32,8 +32,9 @@ from collections import Counter
 
 import numpy as np
 
-from drs_vpt_jax.data.io import need, read_image, require
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.io import need, read_image, read_image_hw, require
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import quat_to_matrix
 
 DATASET = "pandaset"
@@ -87,12 +88,14 @@ def _lidar_file(folder: str, frame: int) -> str:
   return plain if not os.path.isfile(gz) and os.path.isfile(plain) else gz
 
 
-class PandaSet:
+class PandaSet(Sequence):
   """Random-access source of `Sample`s, one per (sequence, frame, camera) (module docstring).
 
   root: the folder of sequence folders. sequences: their names (default all with lidar/).
   cameras: any of CAMERAS. lidar: "pandar64", "pandargt" or "both".
   """
+
+  dataset = DATASET
 
   def __init__(self, root: str, sequences: tuple[str, ...] | None = None, *,
                cameras: tuple[str, ...] = ("front_camera",), lidar: str = "both",
@@ -146,14 +149,24 @@ class PandaSet:
     """T_world_cam [4, 4] of item i (camera/<camera>/poses.json)."""
     return self._items[i][5]
 
-  def scan(self, seq: str, frame: int, T_lidar_world: np.ndarray
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """(points [K, 3] float32 in the LiDAR frame, intensity [K]) of the chosen sensors."""
+  def _image_path(self, i: int) -> str:
+    seq, frame, cam = self._items[i][:3]
+    return os.path.join(self.root, seq, "camera", cam, f"{frame:02d}.jpg")
+
+  def image_view(self, i: int) -> ImageView:
+    seq, frame, cam = self._items[i][:3]
+    return ImageView(read_image(self._image_path(i), DATASET), self._cameras[seq, cam],
+                     f"{cam}/{frame:02d}")
+
+  def scan(self, i: int) -> Scan:
+    """The chosen sensors' points in the LiDAR frame (the release stores them in the world
+    frame), intensity 0-255; the image size from the JPEG's header."""
+    seq, frame, cam, T_cam_lidar, T_lidar_world, _ = self._items[i]
     pd = require("pandas", DATASET)
     path = need(_lidar_file(os.path.join(self.root, seq), frame), DATASET)
     try:
       table = pd.read_pickle(path)
-      xyz, i, d = (table[["x", "y", "z"]].to_numpy(np.float64), table["i"].to_numpy(np.float32),
+      xyz, s, d = (table[["x", "y", "z"]].to_numpy(np.float64), table["i"].to_numpy(np.float32),
                    table["d"].to_numpy())
     except (OSError, EOFError, ValueError, KeyError, TypeError, pickle.UnpicklingError,
             zlib.error) as e:
@@ -162,15 +175,5 @@ class PandaSet:
     if not keep.any():
       raise BadSample(f"{DATASET}: {path} has no points of sensor(s) d in {self.sensors}")
     points = xyz[keep] @ T_lidar_world[:3, :3].T + T_lidar_world[:3, 3]
-    return points.astype(np.float32), i[keep]
-
-  def __getitem__(self, i: int) -> Sample:
-    """Sample: images [1, 1080, 1920, 3], intrinsics [1, 3, 3], points [K, 3] (LiDAR frame),
-    T_cam0_scan [4, 4], intensity [K] (0-255)."""
-    seq, frame, cam, T_cam_lidar, T_lidar_world, _ = self._items[i]
-    image = read_image(os.path.join(self.root, seq, "camera", cam, f"{frame:02d}.jpg"), DATASET)
-    points, intensity = self.scan(seq, frame, T_lidar_world)
-    return make_sample(images=image[None], intrinsics=self._cameras[seq, cam][None],
-                       T_cam0_cami=np.eye(4)[None], points=points, T_cam0_scan=T_cam_lidar,
-                       is_metric=True, dataset=DATASET, scene=seq, frames=(f"{cam}/{frame:02d}",),
-                       scan_id=f"{seq}/{frame:02d}", intensity=intensity)
+    return Scan(points.astype(np.float32), T_cam_lidar, self._cameras[seq, cam],
+                read_image_hw(self._image_path(i), DATASET), seq, f"{seq}/{frame:02d}", s[keep])

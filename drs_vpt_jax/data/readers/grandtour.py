@@ -26,7 +26,7 @@ read with the `zarr` package (docs/data.md). Conventions, as those two agree:
 Choices: one item per (scan, camera) whose nearest image lies within `max_gap_ms` (50 ms: half
 the cameras' 10 Hz period), others counted in `skipped`; a LiDAR is named by its release
 aliases ("hesai": hesai_points_undistorted, hesai_undistorted or hesai, the first present);
-images are undistorted to pinhole ones (data/undistort.py; the HDR and Alphasense cameras are
+images are undistorted to pinhole ones (data/readers/undistort.py; the HDR and Alphasense cameras are
 equidistant fisheyes).
 """
 
@@ -39,10 +39,11 @@ from collections import Counter
 import numpy as np
 
 from drs_vpt_jax.data.io import read_image, require
-from drs_vpt_jax.data.memo import Memo
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.readers.memo import Memo
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import interpolate_pose, nearest, quat_to_matrix
-from drs_vpt_jax.data.undistort import Undistortion, undistortion
+from drs_vpt_jax.data.readers.undistort import Undistortion, undistortion
 
 DATASET = "grandtour"
 LIDAR_ALIASES = ("{}_points_undistorted", "{}_undistorted", "{}")
@@ -89,13 +90,15 @@ def _poses(pos: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
   return T
 
 
-class GrandTour(Memo):
+class GrandTour(Memo, Sequence):
   """Random-access source of `Sample`s, one per synchronised (scan, camera) pair.
 
   root: the folder of mission folders. missions: their names (default all with data/).
   lidar: "hesai", "livox", "velodyne" or an exact group name. cameras: image group names
   ("hdr_front", "alphasense_front_center", "zed2i_left_images", ...).
   """
+
+  dataset = DATASET
 
   def __init__(self, root: str, missions: tuple[str, ...] | None = None, *, lidar: str = "hesai",
                cameras: tuple[str, ...] = ("hdr_front",), max_gap_ms: float = 50.0,
@@ -192,21 +195,24 @@ class GrandTour(Memo):
     except (KeyError, ValueError) as e:
       raise BadSample(f"{DATASET}: {mission}/{cam}: bad camera_info {e!r}") from e
 
-  def __getitem__(self, i: int) -> Sample:
-    """Sample: a pinhole image [1, H, W, 3] and K, points [K, 3] (LiDAR frame), T_cam0_scan."""
-    mission, lidar, row, cam, image_row, T_cam_lidar, _ = self._items[i]
-    scans = self._root(mission)[lidar]
-    valid = int(scans["valid"][row, 0])
-    points = np.asarray(scans["points"][row, :valid], np.float32)
-    if len(points) == 0:
-      raise BadSample(f"{DATASET}: {mission}/{lidar} scan {row} holds no points")
+  def image_view(self, i: int) -> ImageView:
+    mission, _, _, cam, image_row, _, _ = self._items[i]
     path = os.path.join(self.root, mission, "images", cam, f"{image_row:06d}.jpeg")
     image = read_image(path, DATASET)
     pinhole, info = self._undistortion(mission, cam), self._cameras[mission, cam]
     if image.shape[:2] != (int(info["height"]), int(info["width"])):
       raise BadSample(f"{DATASET}: {path} is {image.shape[:2]}, its camera_info says "
                       f"{info['height']} x {info['width']}")
-    return make_sample(images=pinhole(image)[None], intrinsics=pinhole.K[None],
-                       T_cam0_cami=np.eye(4)[None], points=points, T_cam0_scan=T_cam_lidar,
-                       is_metric=True, dataset=DATASET, scene=mission,
-                       frames=(f"{cam}/{image_row:06d}",), scan_id=f"{mission}/{lidar}/{row}")
+    return ImageView(pinhole(image), pinhole.K, f"{cam}/{image_row:06d}")
+
+  def scan(self, i: int) -> Scan:
+    """The LiDAR scan (its frame) of the zarr row; the image size from camera_info."""
+    mission, lidar, row, cam, _, T_cam_lidar, _ = self._items[i]
+    scans = self._root(mission)[lidar]
+    valid = int(scans["valid"][row, 0])
+    points = np.asarray(scans["points"][row, :valid], np.float32)
+    if len(points) == 0:
+      raise BadSample(f"{DATASET}: {mission}/{lidar} scan {row} holds no points")
+    info = self._cameras[mission, cam]
+    return Scan(points, T_cam_lidar, self._undistortion(mission, cam).K,
+                (int(info["height"]), int(info["width"])), mission, f"{mission}/{lidar}/{row}")

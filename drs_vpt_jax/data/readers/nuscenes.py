@@ -26,8 +26,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from drs_vpt_jax.data.io import need, read_bin_scan, read_image
-from drs_vpt_jax.data.sample import BadSample, Sample, make_sample
+from drs_vpt_jax.data.io import need, read_bin_scan, read_image, read_image_hw
+from drs_vpt_jax.data.readers.base import Sequence
+from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import quat_to_matrix
 
 DATASET = "nuscenes"
@@ -79,13 +80,15 @@ def _load_tables(folder: str) -> dict[str, dict[str, dict]]:
   return tables
 
 
-class NuScenes:
+class NuScenes(Sequence):
   """Random-access source of `Sample`s, one per keyframe (see the module docstring).
 
   root: the folder holding v1.0-<split>/, samples/ and sweeps/. version: e.g. "v1.0-test".
   accumulate, skip: sweeps each way and link stride (protocol: 3, 4). ego_box: (x, y) half
   sizes in metres of the LIDAR-frame box whose points are dropped, None keeps all.
   """
+
+  dataset = DATASET
 
   def __init__(self, root: str, version: str = "v1.0-test", *, camera: str = "CAM_FRONT",
                lidar: str = "LIDAR_TOP", exclude_night: bool = True, accumulate: int = 3,
@@ -162,39 +165,38 @@ class NuScenes:
 
   def world_pose(self, i: int) -> np.ndarray:
     """T_global_cam [4, 4] of item i (its ego pose and calibration at the image time)."""
+    return self._item(i).T_global_cam
+
+  def _item(self, i: int) -> _Item:
     item = self._items[i]
     if isinstance(item, BadSample):
       raise item
-    return item.T_global_cam
+    return item
 
-  def _scan(self, item: _Item) -> tuple[np.ndarray, np.ndarray]:
-    """Aggregated (points [K, 3] float32 in the keyframe LIDAR frame, intensity [K])."""
-    points, intensity = [], []
-    for sweep in item.sweeps:
-      p, i = read_bin_scan(sweep.path, DATASET, columns=5)  # x y z intensity ring
-      if self.ego_box is not None:
-        keep = ~((np.abs(p[:, 0]) < self.ego_box[0]) & (np.abs(p[:, 1]) < self.ego_box[1]))
-        p, i = p[keep], i[keep]
-      points.append(p.astype(np.float64) @ sweep.T_key_sweep[:3, :3].T + sweep.T_key_sweep[:3, 3])
-      intensity.append(i)
-    points, intensity = np.concatenate(points), np.concatenate(intensity)
-    if len(points) == 0:
-      raise BadSample(f"{DATASET}: scan {item.sweeps[0].path} ({len(item.sweeps)} sweeps) is "
-                      "empty after ego-box removal")
-    return points.astype(np.float32), intensity
-
-  def __getitem__(self, i: int) -> Sample:
-    """Sample: images [1, H, W, 3] uint8, intrinsics [1, 3, 3], T_cam0_cami identity [1, 4, 4],
-    points [K, 3] (keyframe LIDAR frame), T_cam0_scan [4, 4] = T_cam_lidar, intensity [K]."""
-    item = self._items[i]
-    if isinstance(item, BadSample):
-      raise item
+  def image_view(self, i: int) -> ImageView:
+    item = self._item(i)
     image = read_image(item.image_path, DATASET)
     if item.image_hw[0] and item.image_hw != image.shape[:2]:
       raise BadSample(f"{DATASET}: image {item.image_path} is {image.shape[:2]}, sample_data "
                       f"says {item.image_hw}")
-    points, intensity = self._scan(item)
-    return make_sample(images=image[None], intrinsics=item.K[None], T_cam0_cami=np.eye(4)[None],
-                       points=points, T_cam0_scan=item.T_cam_lidar, is_metric=True,
-                       dataset=DATASET, scene=item.scene, frames=(item.cam_token,),
-                       scan_id=item.lidar_token, intensity=intensity)
+    return ImageView(image, item.K, item.cam_token)
+
+  def scan(self, i: int) -> Scan:
+    """The keyframe LIDAR sweep aggregated with its neighbours (keyframe LIDAR frame),
+    T_cam_scan = T_cam_lidar; the image size from sample_data, else the image's header."""
+    item = self._item(i)
+    points, intensity = [], []
+    for sweep in item.sweeps:
+      p, s = read_bin_scan(sweep.path, DATASET, columns=5)  # x y z intensity ring
+      if self.ego_box is not None:
+        keep = ~((np.abs(p[:, 0]) < self.ego_box[0]) & (np.abs(p[:, 1]) < self.ego_box[1]))
+        p, s = p[keep], s[keep]
+      points.append(p.astype(np.float64) @ sweep.T_key_sweep[:3, :3].T + sweep.T_key_sweep[:3, 3])
+      intensity.append(s)
+    points, intensity = np.concatenate(points), np.concatenate(intensity)
+    if len(points) == 0:
+      raise BadSample(f"{DATASET}: scan {item.sweeps[0].path} ({len(item.sweeps)} sweeps) is "
+                      "empty after ego-box removal")
+    hw = item.image_hw if item.image_hw[0] else read_image_hw(item.image_path, DATASET)
+    return Scan(points.astype(np.float32), item.T_cam_lidar, item.K, hw, item.scene,
+                item.lidar_token, intensity)

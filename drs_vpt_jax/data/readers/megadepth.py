@@ -28,7 +28,7 @@ from collections import Counter
 
 import numpy as np
 
-from drs_vpt_jax.data.colmap import SfMModel
+from drs_vpt_jax.data.readers.colmap import SfMModel
 from drs_vpt_jax.data.io import need, require
 from drs_vpt_jax.data.sample import BadSample, Sample, make_sample, relative_to_view0
 
