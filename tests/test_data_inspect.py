@@ -7,6 +7,7 @@ import os
 import pytest
 
 import test_data_argoverse2
+import test_data_dgp
 import test_data_eth3d
 import test_data_generic
 import test_data_grandtour
@@ -42,6 +43,7 @@ WRITERS = {
     "pandaset": lambda root: (test_data_pandaset._write_sequence(root) and str(root), []),
     "oxford_spires": _spires,
     "grandtour": lambda root: (test_data_grandtour._write(root) and str(root), []),
+    "dgp": lambda root: (test_data_dgp._write(root) and str(root), []),
     "sevenscenes": lambda root: (test_data_indoor.write_kitchen(root),
                                  ["scene=redkitchen", f"cache_dir={root}/cache"]),
     "twelvescenes": lambda root: (test_data_indoor.write_room(root),

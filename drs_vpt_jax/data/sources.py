@@ -10,6 +10,7 @@
   pandaset       PandaSet(root, sequences, cameras, lidar, max_gap_ms)
   oxford_spires  OxfordSpires(root, calibration, sequences, cameras, mode "sweep" / "map", ...)
   grandtour      GrandTour(root, missions, lidar, cameras, max_gap_ms, odometry)
+  dgp            DGP(root, camera, lidar, scenes): TRI's DGP scenes (DDAD's format)
   sevenscenes    SevenScenes(root, scene, split) queries, or with num_views: CovisibleSets of
                  the split (training), covisibility cached next to the map cache
   twelvescenes   TwelveScenes(root, room, split), num_views as sevenscenes
@@ -22,7 +23,7 @@
   scannetpp      ScanNetPP(root, scenes, split, num_views, scan, depth): DSLR against the laser scan
 
 The LiDAR-and-camera kinds (kitti_odometry, nuscenes, argoverse2, pandaset, oxford_spires,
-grandtour) take `num_views` too: N-view samples of one sequence and camera
+grandtour, dgp) take `num_views` too: N-view samples of one sequence and camera
 (covisibility.CovisibleItems), with `covisibility_cache` (default
 ~/.cache/drs_vpt_jax/covisibility; `python -m drs_vpt_jax.data.precompute` fills it for a
 whole root) and `window`.
@@ -33,13 +34,10 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping
 
-from drs_vpt_jax.data import covisibility
-from drs_vpt_jax.data.readers import argoverse2, eth3d, generic, grandtour, kitti
-from drs_vpt_jax.data.readers import megadepth, nuscenes
-from drs_vpt_jax.data import synthetic
-from drs_vpt_jax.data.readers import oxford_spires, pandaset, sevenscenes, twelvescenes, wai
-from drs_vpt_jax.data import scene_cache
-from drs_vpt_jax.data.readers import scannetpp, wildrgbd
+from drs_vpt_jax.data import covisibility, scene_cache, synthetic
+from drs_vpt_jax.data.readers import (argoverse2, dgp, eth3d, generic, grandtour, kitti, megadepth,
+                                      nuscenes, oxford_spires, pandaset, scannetpp, sevenscenes,
+                                      twelvescenes, wai, wildrgbd)
 
 
 def _synthetic(scenes: Mapping | None = None, split: str = "train", size: int = 100_000,
@@ -83,6 +81,7 @@ KINDS = {
     "pandaset": _sequences(pandaset.PandaSet, "pandaset"),
     "oxford_spires": _sequences(oxford_spires.OxfordSpires, "oxford_spires"),
     "grandtour": _sequences(grandtour.GrandTour, "grandtour"),
+    "dgp": _sequences(dgp.DGP, "dgp"),
     "sevenscenes": _posed_depth(sevenscenes.SevenScenes),
     "twelvescenes": _posed_depth(twelvescenes.TwelveScenes),
     "generic": generic.GenericFolder,
