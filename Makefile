@@ -39,7 +39,7 @@ train-long: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic_long \
 	    --workdir out/train_long
 
-# A rendered street: its LiDAR sweep aligned to the image by the classical mode (out/demo).
+# A rig of rendered streets calibrated by the classical mode and its self-check (out/demo).
 demo: $(STAMP)
 	$(PY) -m drs_vpt_jax.calib.demo --out out/demo
 

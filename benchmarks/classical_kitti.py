@@ -74,14 +74,8 @@ def folder_frames(folders: list[str]) -> list[tuple]:
 
 def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
   """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds first..first+n-1."""
-  from drs_vpt_jax.calib.demo import SCENE
-  from drs_vpt_jax.data import synthetic
-  out = []
-  for seed in range(first, first + n):
-    s = synthetic.render_sample(2 * seed + 1, SCENE)
-    out.append((f"street_{seed}", s.images[0], s.intrinsics[0].astype(np.float64), s.points,
-                s.T_cam0_scan.astype(np.float64)))
-  return out
+  from drs_vpt_jax.calib.demo import streets
+  return [(f"street_{first + k}", *frame[1:]) for k, frame in enumerate(_frames(streets(n, first)))]
 
 
 def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, config) -> dict:

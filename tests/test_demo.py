@@ -50,13 +50,15 @@ def test_config_typos_are_rejected():
     configs_from_dict(cfg)
 
 
-def test_calib_demo_aligns_a_rendered_street(tmp_path):
-  """`make demo`: the classical mode from a 1-2 deg / 10-20 cm start on a rendered sweep."""
+def test_calib_demo_aligns_a_rig_of_rendered_streets(tmp_path):
+  """`make demo`: the classical mode from a 1-2 deg / 10-20 cm start on 16 rendered sweeps,
+  judged by the self-check as `register` judges (measured 0.036 deg / 6 mm, accepted)."""
   from drs_vpt_jax.calib import demo as calibration_demo
   assert calibration_demo.main(["--out", str(tmp_path)]) == 0
   with open(os.path.join(tmp_path, "result.json")) as f:
     result = json.load(f)
-  assert result["truth"]["rot_deg"] < 1e-3 and result["start"]["rot_deg"] >= 1.0
-  assert result["classical"]["rot_deg"] < result["start"]["rot_deg"] and not result["failed"]
+  assert result["start"]["rot_deg"] >= 1.0 and result["start"]["trans_m"] >= 0.1
+  assert result["verdict"] == "improved" and result["frames_used"] >= 8 and not result["failed"]
+  assert result["classical"]["rot_deg"] < 0.2 and result["classical"]["trans_m"] < 0.02
   picture = np.asarray(Image.open(result["png"]))
   assert picture.shape[0] > 3 * 256 and picture.shape[1] > 832 and picture.std() > 10

@@ -1,5 +1,6 @@
-"""The classical mode as `register --mode classical` runs it: calibrate, self-check, and each
-frame's `registration.Result` (the pictures' frame carrying the chamfer maps)."""
+"""The classical mode as its entry points run it (`register --mode classical`, `make demo`):
+calibrate, self-check, and for `register` each frame's `registration.Result` (the pictures'
+frame carrying the chamfer maps)."""
 
 from __future__ import annotations
 
@@ -7,26 +8,32 @@ from typing import Sequence
 
 import numpy as np
 
-from drs_vpt_jax.calib.check import CheckConfig, check
+from drs_vpt_jax.calib.check import CheckConfig, Verdict, check
 from drs_vpt_jax.calib.config import ClassicalConfig
 from drs_vpt_jax.calib.image_edges import edge_strength, grayscale
-from drs_vpt_jax.calib.solve import Frame, calibrate
+from drs_vpt_jax.calib.solve import Calibration, Frame, calibrate
 from drs_vpt_jax.registration import Result
 
 
-def run(frames: Sequence[Frame], rules: CheckConfig) -> tuple[list[Result], int]:
-  """Calibrate the frames jointly and check the result by `rules` (a CheckConfig): (each
-  frame's Result, the frame whose pictures are drawn: the first one used; only it carries the
-  feature maps)."""
-  config = ClassicalConfig()
+def checked(frames: Sequence[Frame], rules: CheckConfig,
+            config: ClassicalConfig = ClassicalConfig()) -> tuple[Calibration, Verdict]:
+  """The frames calibrated jointly and the result judged by `rules`: the verdict's
+  T_cam_scan is what an entry point reports (the start where it is rejected)."""
   c = calibrate(frames, config)
+  return c, check(c, frames, rules)
+
+
+def run(frames: Sequence[Frame], rules: CheckConfig) -> tuple[list[Result], int]:
+  """`checked`, as `register` writes it: (each frame's Result, the frame whose pictures are
+  drawn: the first one used; only it carries the feature maps)."""
+  config = ClassicalConfig()
+  c, v = checked(frames, rules, config)
   if not c.used.any():
     counts = ", ".join(str(len(e.points)) for e in c.edges)
     raise ValueError(f"--mode classical: {counts} scan depth-edge points in view under the "
                      f"initial guess, fewer than the {config.min_edge_points} it needs in at "
                      "least one frame (a scan with few depth discontinuities, or one that barely "
                      "overlaps the image)")
-  v = check(c, frames, rules)
   verdict = {k: x for k, x in v._asdict().items() if k not in ("T_cam_scan", "weak")} | {
       "unconstrained": list(v.weak), "frames_used": c.used.tolist()}
   shown = int(np.argmax(c.used))

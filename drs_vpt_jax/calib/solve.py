@@ -9,9 +9,9 @@ normal equations (`align.gauss_newton.shared_gauss_newton`): a frame weighs by i
 frame with few depth edges in view simply adds little. Frames with fewer than
 `min_edge_points` edge points are left out of the solve (`Calibration.used`).
 
-The search (`calib.starts`, `calib.config`): a grid of start rotations about the guess (applied to every
-frame alike), all refined in one batched, jitted call; staged levels and free parameters;
-the lowest pooled cost wins. A rig of `RIG_FRAMES` frames or more in the solve also
+The search (`calib.starts`, `calib.config`): a grid of start rotations about the guess
+(applied to every frame alike), all refined in one batched, jitted call; staged levels and
+free parameters; the lowest pooled cost wins. A rig of `RIG_FRAMES` frames or more in the solve also
 searches start shifts and solves the translation (`ClassicalConfig.rig_search`): enough frames
 pin it, and their halves can check it (`calib.check`). Image features and scan
 edges are computed once per frame on the host; the iterations are one compiled program per
@@ -45,7 +45,8 @@ class Frame(NamedTuple):
 
 
 class FrameEdges(NamedTuple):
-  """What the solve sees of one frame (`image_edges.image_feature_maps`, `scan_edges.edge_points`)."""
+  """What the solve sees of one frame (`image_edges.image_feature_maps`,
+  `scan_edges.edge_points`)."""
   image_features: list[np.ndarray]  # per level [h, w, C] maps (`image_edges.image_feature_maps`)
   pixel_weights: list[np.ndarray]  # per level [h, w], 0 off the image
   points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
