@@ -7,6 +7,7 @@ binary, unreadable image), never with a bare OSError or a silently wrong array.
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import types
 
@@ -253,6 +254,15 @@ def read_matrix(path: str, dataset: str, shape: tuple[int, int] = (4, 4)) -> np.
   if not np.all(np.isfinite(values)):
     raise BadSample(f"{dataset}: {path} holds non-finite values")
   return values
+
+
+def read_json(path: str, dataset: str):
+  """A JSON file's value; BadSample naming a missing or unparsable file."""
+  try:
+    with open(need(path, dataset)) as f:
+      return json.load(f)
+  except ValueError as e:
+    raise BadSample(f"{dataset}: cannot parse {path}: {e}") from e
 
 
 def read_key_values(path: str, dataset: str, text_keys: tuple[str, ...] = ()

@@ -26,26 +26,17 @@ coefficient is refused, naming the camera.
 from __future__ import annotations
 
 import glob
-import json
 import os
 
 import numpy as np
 
-from drs_vpt_jax.data.io import need, read_image, read_image_hw
+from drs_vpt_jax.data.io import need, read_image, read_image_hw, read_json
 from drs_vpt_jax.data.readers.base import Sequence
 from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import quat_to_matrix
 
 DATASET = "dgp"
 DISTORTION = ("k1", "k2", "k3", "k4", "k5", "k6", "p1", "p2", "xi", "alpha", "beta")
-
-
-def read_json(path: str):
-  try:
-    with open(need(path, DATASET)) as f:
-      return json.load(f)
-  except ValueError as e:
-    raise BadSample(f"{DATASET}: cannot parse {path}: {e}") from e
 
 
 def pose(entry: dict, where: str) -> np.ndarray:
@@ -117,7 +108,7 @@ class DGP(Sequence):
       raise BadSample(f"{DATASET}: no sample of {root} holds both {camera!r} and {lidar!r}")
 
   def _add_scene(self, path: str) -> None:
-    scene, folder, calibrations = read_json(path), os.path.dirname(path), {}
+    scene, folder, calibrations = read_json(path, DATASET), os.path.dirname(path), {}
     try:
       data = {d["key"]: d for d in scene["data"]}
       for sample in scene["samples"]:
@@ -135,7 +126,7 @@ class DGP(Sequence):
 
   def _calibration(self, path: str) -> tuple[np.ndarray, np.ndarray]:
     """(T_cam_lidar [4, 4], the camera's K [3, 3]) of a calibration file."""
-    calib = read_json(path)
+    calib = read_json(path, DATASET)
     try:
       index = {name: k for k, name in enumerate(calib["names"])}
       ext = {n: pose(calib["extrinsics"][index[n]], f"{path} {n}")

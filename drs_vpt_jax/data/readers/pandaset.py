@@ -24,7 +24,6 @@ them (docs/data.md). Choices:
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import zlib
@@ -32,7 +31,7 @@ from collections import Counter
 
 import numpy as np
 
-from drs_vpt_jax.data.io import need, read_image, read_image_hw, require
+from drs_vpt_jax.data.io import need, read_image, read_image_hw, read_json, require
 from drs_vpt_jax.data.readers.base import Sequence
 from drs_vpt_jax.data.sample import BadSample, ImageView, Scan
 from drs_vpt_jax.data.transforms import quat_to_matrix
@@ -43,25 +42,17 @@ CAMERAS = ("front_camera", "front_left_camera", "front_right_camera", "left_came
 LIDARS = {"pandar64": (0,), "pandargt": (1,), "both": (0, 1)}
 
 
-def read_json(path: str):
-  try:
-    with open(need(path, DATASET)) as f:
-      return json.load(f)
-  except ValueError as e:
-    raise BadSample(f"{DATASET}: cannot parse {path}: {e}") from e
-
-
 def read_poses(path: str) -> np.ndarray:
   """[F, 4, 4] sensor -> world of a poses.json (heading w x y z named, position x y z)."""
   try:
-    return np.stack([_pose(p) for p in read_json(path)])
+    return np.stack([_pose(p) for p in read_json(path, DATASET)])
   except (KeyError, TypeError, ValueError) as e:
     raise BadSample(f"{DATASET}: {path}: expected a list of {{position, heading}}: {e!r}") from e
 
 
 def read_intrinsics(path: str) -> np.ndarray:
   """K [3, 3] of an intrinsics.json {fx, fy, cx, cy}."""
-  k = read_json(path)
+  k = read_json(path, DATASET)
   try:
     K = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
   except (KeyError, TypeError, ValueError) as e:
@@ -121,12 +112,14 @@ class PandaSet(Sequence):
   def _add_sequence(self, seq: str, cameras, max_gap_s: float):
     folder = os.path.join(self.root, seq)
     T_world_lidar = read_poses(os.path.join(folder, "lidar", "poses.json"))
-    t_lidar = np.asarray(read_json(os.path.join(folder, "lidar", "timestamps.json")), np.float64)
+    t_lidar = np.asarray(read_json(os.path.join(folder, "lidar", "timestamps.json"), DATASET),
+                         np.float64)
     for cam in cameras:
       cam_dir = os.path.join(folder, "camera", cam)
       self._cameras[seq, cam] = read_intrinsics(os.path.join(cam_dir, "intrinsics.json"))
       T_world_cam = read_poses(os.path.join(cam_dir, "poses.json"))
-      t_cam = np.asarray(read_json(os.path.join(cam_dir, "timestamps.json")), np.float64)
+      t_cam = np.asarray(read_json(os.path.join(cam_dir, "timestamps.json"), DATASET),
+                         np.float64)
       frames = min(len(T_world_lidar), len(t_lidar), len(T_world_cam), len(t_cam))
       if len({len(T_world_lidar), len(t_lidar), len(T_world_cam), len(t_cam)}) > 1:
         self.skipped[f"{seq}/{cam}: frames beyond the shortest pose/timestamp list"] += (
