@@ -393,7 +393,8 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   config_json = json.loads(cfg.to_json())
   flops, bad_in_a_row, last_eval = None, 0, {}
   progress = Progress(int(state["step"]), cfg.train.steps)
-  limit, last = cfg.train.get("time_limit_s") or float("inf"), cfg.train.steps
+  limit, last = cfg.train.get("time_limit_s"), cfg.train.steps
+  limit = float("inf") if limit is None else limit  # 0: one step
   for step in range(int(state["step"]), cfg.train.steps):
     batch = parallel.global_batch(next(data_iter), mesh)
     if flops is None:

@@ -70,7 +70,8 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   """A run SIGKILLed mid-training resumes from its latest committed checkpoint and retraces the
   uninterrupted run bit for bit. The reference is the victim's own trajectory before the kill:
   its later checkpoints are set aside, so that the resumed run starts from the first one and
-  recomputes them. Two training processes; the victim's console is checked as a user reads it."""
+  recomputes them. Two training processes; the victim's console is checked as a user reads it.
+  A third continues the run under `train.time_limit_s`."""
   steps, every, kill_at = 8, 2, 4
   victim = _train(tmp_path, steps, every, ["--config.train.keep=10"])
   printed = []
@@ -99,6 +100,14 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   resumed_losses = _losses(tmp_path, after=len(victim_losses))
   retraced = range(first + 1, max(victim_losses) + 1)
   assert all(resumed_losses[s] == victim_losses[s] for s in retraced)  # the same batches
+  # Rerun for more steps with a time limit of 0: one step, then it ends as if at its last
+  # (logged and saved), and exits 0.
+  limited = _train(tmp_path, steps + 4, every, ["--config.train.keep=10",
+                                                 "--config.train.time_limit_s=0"])
+  out, _ = limited.communicate(timeout=HANG_GUARD_S)
+  assert limited.returncode == 0, out[-3000:]
+  assert f"train.time_limit_s=0 reached at step {steps + 1}: stopping" in out, out[-3000:]
+  assert _committed(tmp_path)[-1] == steps + 1 and max(_losses(tmp_path)) == steps + 1
 
 
 def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
