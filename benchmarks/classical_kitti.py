@@ -78,15 +78,14 @@ def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
   return [(f"street_{first + k}", *frame[1:]) for k, frame in enumerate(_frames(streets(n, first)))]
 
 
-def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, config) -> dict:
+def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config) -> dict:
   """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
   from drs_vpt_jax.calib import check, solve
   inputs = [solve.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
   result = solve.calibrate(inputs, config)
   seconds = time.perf_counter() - start
-  verdict = check.check(result, inputs,
-                                  rules=check.CheckConfig(min_frames=min_frames))
+  verdict = check.check(result, inputs, rules)
   truth = [f[4] for f in frames]
   mean = lambda poses: tuple(np.mean([pose_errors(T, T_true)[k] for T, T_true in
                                       zip(poses, truth)]) for k in (0, 1))
@@ -97,26 +96,26 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, min_frames: int, con
           "verdict": verdict.status, "reason": verdict.reason, "sigma": verdict.sigma,
           "frame_costs": verdict.frame_costs, "subsets": verdict.subsets, "accepted_rot_deg": r2,
           "accepted_trans_m": t2, "failed": bool(result.failed),
-          "edge_points": [len(e.points) for e in result.edges],
+          "edge_points": [len(e.points) for e in result.edges], "rival": result.rival,
           "seconds": None if first is seconds else seconds}
 
 
-def run(frames: list[tuple], modes: list[str], trials: int, seed: int, min_frames: int,
-        config) -> dict:
+def run(frames: list[tuple], modes: list[str], trials: int, seed: int, rules, config,
+        start: tuple = ((1.0, 2.0), (0.1, 0.2))) -> dict:
   from drs_vpt_jax.calib import starts
   out, timer = {"config": repr(config)}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], starts.perturbation(rng), timer, min_frames, config)
+      rows += [_trial([frame], starts.perturbation(rng, *start), timer, rules, config)
                for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, starts.perturbation(rng), timer, min_frames, config)
+    rows = [_trial(frames, starts.perturbation(rng, *start), timer, rules, config)
             for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
@@ -152,22 +151,21 @@ def _accepted_worse(rows: list[dict]) -> float:
   return float(np.mean(worse)) if worse else 0.0
 
 
-def classical_config(settings: list[str], parser: argparse.ArgumentParser):
-  """The default ClassicalConfig with FIELD=VALUE settings (Python literals)."""
+def settings(cls, items: list[str], parser: argparse.ArgumentParser):
+  """`cls()` (a settings dataclass) with FIELD=VALUE items (Python literals)."""
   import ast
   import dataclasses
-  from drs_vpt_jax.calib.config import ClassicalConfig
-  fields = {f.name for f in dataclasses.fields(ClassicalConfig)}
+  fields = {f.name for f in dataclasses.fields(cls)}
   changes = {}
-  for item in settings:
+  for item in items:
     name, _, value = item.partition("=")
     if name not in fields:
-      parser.error(f"--set {item}: no ClassicalConfig field {name!r}")
+      parser.error(f"{item}: no {cls.__name__} field {name!r}")
     try:
       changes[name] = ast.literal_eval(value)
     except (ValueError, SyntaxError):
-      parser.error(f"--set {item}: the value is not a Python literal")
-  return dataclasses.replace(ClassicalConfig(), **changes)
+      parser.error(f"{item}: the value is not a Python literal")
+  return dataclasses.replace(cls(), **changes)
 
 
 def main():
@@ -188,10 +186,17 @@ def main():
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--min-frames", type=int, default=3,
                       help="the self-check's min_frames (1: single frames judged on their own)")
+  parser.add_argument("--start", default="1,2,0.1,0.2", metavar="DEG0,DEG1,M0,M1",
+                      help="the starts' rotation (deg) and translation (m) ranges; 0,0,0,0 "
+                           "starts at the truth")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="a ClassicalConfig field, e.g. --set orientation_weight=0.5")
+  parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
+                      help="a CheckConfig field of the self-check, e.g. --rule min_decrease=0.03")
   args = parser.parse_args()
-  config = classical_config(args.set, parser)
+  from drs_vpt_jax.calib.check import CheckConfig
+  from drs_vpt_jax.calib.config import ClassicalConfig
+  config = settings(ClassicalConfig, args.set, parser)
   if sum(map(bool, (args.synthetic, args.source, args.folder))) > 1:
     parser.error("give one of --folder, --source or --synthetic")
   if args.root and not args.source:
@@ -203,7 +208,11 @@ def main():
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}
   modes = ["single", "multi"] if args.mode == "both" else [args.mode]
-  out.update(run(frames, modes, args.trials, args.seed, args.min_frames, config))
+  d0, d1, m0, m1 = (float(v) for v in args.start.split(","))
+  out["start"] = {"rot_deg": [d0, d1], "trans_m": [m0, m1]}
+  rules = settings(CheckConfig, [f"min_frames={args.min_frames}"] + args.rule, parser)
+  out["rules"] = repr(rules)
+  out.update(run(frames, modes, args.trials, args.seed, rules, config, ((d0, d1), (m0, m1))))
   print(json.dumps(out, indent=1))
 
 

@@ -20,7 +20,11 @@ better than its start:
   - the translation is accepted only where the halves below vouch for it (from
     `min_subset_frames` frames): each half's cost must fall by `min_decrease` from the
     result's rotation at the start translation to the result itself; else the translation is
-    kept at the start and only the rotation is refined (`unconstrained: translation`);
+    kept at the start and only the rotation is refined (`unconstrained: translation`); with
+    fewer frames, a camera axis' translation is refined where `min_translation_frames` frames
+    were solved and its sigma is below `max_translation_sigma`, else kept (`t_x (kept)`);
+  - another minimum of the search (a start that ended `rival_apart_deg` / `rival_apart_m`
+    from the winner) costing less than (1 + `min_rival_margin`) x the winner's: ambiguous;
   - agreement of independent subsets: each frame alone votes whether the result is better
     than the start (its own cost falls, on the map the search ran on: the oriented one below
     a rig; the tests above use the plain chamfer map, `_problem`), and the votes must pass a
@@ -76,6 +80,14 @@ class CheckConfig:
   # were worse than their start in 17-21 % of the KITTI trials, three frames' in 0 of 35
   # (benchmarks/RESULTS.md). 1 accepts a single frame on its cost test alone.
   min_frames: int = 3
+  # Another minimum of the search (`Calibration.rival`: a start that ended apart from the
+  # winner) costing less than (1 + this) x the winner's: the edges do not single out one pose.
+  min_rival_margin: float = 0.0
+  # Without the halves' evidence (fewer than min_subset_frames), a translation axis (camera
+  # frame) is refined from this many frames where its sigma is below max_translation_sigma
+  # metres, and kept at the start otherwise (issue 39: translation where the frames pin it).
+  min_translation_frames: int = 3
+  max_translation_sigma: float = 0.02
 
   def __post_init__(self):
     if self.min_frames < 1:
@@ -186,10 +198,12 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     halves = _halves(result, frames)
     subsets = _subset_disagreement(frames, result, halves)
     subsets["translation_falls"] = _halves_prefer_translation(result, halves, T_init, rules)
-  loose = not subsets or not all(subsets["translation_falls"])
-  if loose:
+  kept = _translation_kept(sigma, int(result.used.sum()), subsets, rules)
+  if kept.all():
     weak = tuple(dict.fromkeys(weak + ("translation",)))
-  T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, loose)
+  elif kept.any():
+    weak = tuple(dict.fromkeys(weak + tuple(f"t_{a} (kept)" for a, k in zip("xyz", kept) if k)))
+  T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, kept)
   c1, f1 = problem.cost(T)
   if problem.config != result.config:  # each frame votes on the map the search ran on
     votes = _problem(result, frames, plain=False)
@@ -197,6 +211,11 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
+  rival = result.rival
+  if rival is not None and rival[0] < 1.0 + rules.min_rival_margin:
+    return keep(f"ambiguous: another minimum {rival[1]:.2f} deg / {rival[2]:.3f} m from the "
+                f"result costs only {100 * (rival[0] - 1):.1f} % more (below "
+                f"{100 * rules.min_rival_margin:g} %)")
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
@@ -228,12 +247,25 @@ def votes_needed(n: int, level: float) -> int:
   return next((k for k in range(n + 1) if binom.sf(k - 1, n, 0.5) <= level), n)
 
 
-def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation: bool) -> np.ndarray:
-  """D T_init,f [F, 4, 4], with each frame's start translation where keep_translation."""
+def _corrected(D: np.ndarray, T_init: np.ndarray, keep_translation) -> np.ndarray:
+  """D T_init,f [F, 4, 4], with each frame's start translation along the camera axes where
+  keep_translation (a bool, or one per axis [3])."""
   T = D @ T_init
-  if keep_translation:
-    T[:, :3, 3] = T_init[:, :3, 3]
+  keep = np.broadcast_to(np.asarray(keep_translation, bool), (3,))
+  T[:, :3, 3] = np.where(keep, T_init[:, :3, 3], T[:, :3, 3])
   return T
+
+
+def _translation_kept(sigma: dict[str, float], frames: int, subsets: dict,
+                      rules: CheckConfig) -> np.ndarray:
+  """Per camera axis [3], whether the start's translation is kept: with the halves' evidence
+  (`subsets`), where a half's cost does not fall with it; without, where fewer than
+  min_translation_frames frames were solved or the axis' sigma exceeds max_translation_sigma."""
+  if subsets:
+    return np.full(3, not all(subsets["translation_falls"]))
+  if frames < rules.min_translation_frames:
+    return np.ones(3, bool)
+  return np.array([sigma[a] > rules.max_translation_sigma for a in ("t_x", "t_y", "t_z")])
 
 
 def _halves(result: Calibration, frames: Sequence[Frame]) -> list[tuple[np.ndarray, _Problem]]:

@@ -65,6 +65,9 @@ class ClassicalConfig:
   range_limits: tuple[float, float] = (1.0, 80.0)  # metres from the scan origin
   view_margin: float = 0.05  # share of the image size kept around the view at T_init
   min_edge_points: int = 50  # fewer: no refinement, failed
+  # Start results this far from the winner (frame 0) are another minimum (`Calibration.rival`).
+  rival_apart_deg: float = 0.3
+  rival_apart_m: float = 0.05
   canvas_multiple: int = 32  # maps are padded to multiples of this (shared shapes)
   border: float = 2.0  # level px
 

@@ -64,6 +64,9 @@ class Calibration(NamedTuple):
   used: np.ndarray  # [F] bool: the frame had min_edge_points and entered the solve
   canvas: tuple[int, int]  # (H', W') every frame's maps are padded to
   config: ClassicalConfig  # the search it ran (`calibrate` picks `rig_search` for rigs)
+  # The cheapest other minimum the starts found (`_rival`): (its cost / the winner's, rotation
+  # deg and translation m of frame 0 from the winner), None where no start ended apart from it.
+  rival: tuple[float, float, float] | None = None
 
   @property
   def T_cam_scan(self) -> np.ndarray:
@@ -176,9 +179,24 @@ def stacked(edges: Sequence[FrameEdges], config: ClassicalConfig
   return P, levels
 
 
+def _rival(T_last: np.ndarray, cost: np.ndarray, best: int, apart_deg: float, apart_m: float
+           ) -> tuple[float, float, float] | None:
+  """(cost ratio, rotation deg, translation m) of the cheapest start result [S, F, 4, 4] whose
+  frame 0 ends more than apart_deg or apart_m from the winner's (finite costs only)."""
+  R = np.einsum("sji,jk->sik", T_last[:, 0, :3, :3], T_last[best, 0, :3, :3])
+  rot = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+  trans = np.linalg.norm(T_last[:, 0, :3, 3] - T_last[best, 0, :3, 3], axis=1)
+  apart = np.isfinite(cost) & ((rot > apart_deg) | (trans > apart_m))
+  if not apart.any():
+    return None
+  k = int(np.argmin(np.where(apart, cost, np.inf)))
+  return float(cost[k] / max(cost[best], 1e-12)), float(rot[k]), float(trans[k])
+
+
 def _solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[int, int],
-           config: ClassicalConfig) -> tuple[np.ndarray, float] | None:
-  """All starts through the batched engine: (T_stages [S, F, 4, 4], cost) of the best, or None."""
+           config: ClassicalConfig) -> tuple[np.ndarray, float, tuple | None] | None:
+  """All starts through the batched engine: (T_stages [S, F, 4, 4], cost, `_rival`) of the
+  best, or None."""
   P, levels = stacked(edges, config)
   T_init = np.stack([f.T_init for f in frames])
   starts = start_poses(config)[:, None] @ T_init
@@ -189,8 +207,11 @@ def _solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[i
   ok = ~failed & np.isfinite(cost) & np.all(np.isfinite(T_all), (1, 2, 3, 4))
   if not ok.any():
     return None
-  best = int(np.argmin(np.where(ok, cost, np.inf)))
-  return T_all[best].astype(np.float64), float(cost[best])
+  cost = np.where(ok, cost, np.inf)
+  best = int(np.argmin(cost))
+  rival = _rival(T_all[:, -1].astype(np.float64), cost, best, config.rival_apart_deg,
+                 config.rival_apart_m)
+  return T_all[best].astype(np.float64), float(cost[best]), rival
 
 
 def correction_of(T: np.ndarray, T_init: np.ndarray) -> np.ndarray:
@@ -234,7 +255,7 @@ def solve(frames: Sequence[Frame], edges: Sequence[FrameEdges], canvas: tuple[in
   if solved is None:
     stages = np.broadcast_to(T_init, (len(config.stages),) + T_init.shape).copy()
     return Calibration(np.eye(4), stages, True, float("inf"), tuple(edges), used, canvas, config)
-  T_kept, cost = solved
+  T_kept, cost, rival = solved
   D = [correction_of(T, T_init[used]) for T in T_kept]  # per stage
   stages = np.stack([d @ T_init for d in D])
-  return Calibration(D[-1], stages, False, cost, tuple(edges), used, canvas, config)
+  return Calibration(D[-1], stages, False, cost, tuple(edges), used, canvas, config, rival)
