@@ -73,3 +73,22 @@ def test_frames_vote_by_a_sign_test():
     else:
       assert tail(k, n) <= 0.05 < tail(k - 1, n)
   assert [votes_needed(n, 0.05) for n in (3, 5, 8, 13)] == [3, 5, 7, 10]
+
+
+def test_a_parked_vehicles_repeated_frames_count_as_one():
+  """Frames with the same guess and nearly the same image (a stationary rig's, as the shared
+  tri_dgp scene's three) are one view for the votes and min_frames; a frame with another
+  image or another guess is not."""
+  from types import SimpleNamespace
+
+  from drs_vpt_jax.calib.check import _distinct_views
+  rng = np.random.default_rng(0)
+  blocks = lambda: np.kron(rng.integers(0, 255, (8, 12, 3)), np.ones((8, 8, 1)))  # 64 x 96
+  image, other = blocks().astype(np.uint8), blocks().astype(np.uint8)
+  noisy = np.clip(image + rng.normal(0, 2, image.shape), 0, 255).astype(np.uint8)
+  T_moved = np.eye(4)
+  T_moved[0, 3] = 0.01
+  frames = [SimpleNamespace(image=im, T_init=T) for im, T in
+            ((image, np.eye(4)), (noisy, np.eye(4)), (other, np.eye(4)), (image, T_moved))]
+  result = SimpleNamespace(used=np.ones(4, bool))
+  assert _distinct_views(result, frames, CheckConfig()) == [0, 2, 3]

@@ -149,7 +149,7 @@ def test_classical_mode_refines_one_frame_but_does_not_accept_it_by_default(tmp_
   assert errors["init"]["rot_deg"] > 0.9 and final["rot_deg"] < errors["init"]["rot_deg"]
   assert record["verdict"]["status"] == "rejected"
   np.testing.assert_array_equal(np.asarray(record["T_cam0_scan"]), np.asarray(record["T_init"]))
-  assert "1 frame(s) cannot vouch for the result" in capsys.readouterr().err
+  assert "1 distinct frame(s) cannot vouch for the result" in capsys.readouterr().err
 
 
 def test_learned_pose_that_sees_no_point_exits_2(tmp_path, tiny_checkpoint, capsys, monkeypatch):

@@ -80,9 +80,15 @@ class CheckConfig:
   # were worse than their start in 17-21 % of the KITTI trials, three frames' in 0 of 35
   # (benchmarks/RESULTS.md). 1 accepts a single frame on its cost test alone.
   min_frames: int = 3
-  # Another minimum of the search (`Calibration.rival`: a start that ended apart from the
-  # winner) costing less than (1 + this) x the winner's: the edges do not single out one pose.
-  min_rival_margin: float = 0.0
+  # Another minimum of the search (`Calibration.rival`) farther than rival_far_deg from the
+  # result and costing less than (1 + rival_margin) x its cost: the edges do not single out a
+  # pose within the search's reach (tri_dgp CAMERA_01, whose cost at the truth is no lower than
+  # 1-2 deg away: benchmarks/RESULTS.md, "Classical mode on a second rig").
+  rival_margin: float = 0.0035
+  rival_far_deg: float = 1.5
+  # Frames that repeat another's view (a parked vehicle's: the same T_init and nearly the same
+  # image, `_distinct_views`) are one frame for the votes and min_frames.
+  repeat_difference: float = 0.03
   # Without the halves' evidence (fewer than min_subset_frames), a translation axis (camera
   # frame) is refined from this many frames where its sigma is below max_translation_sigma
   # metres, and kept at the start otherwise (issue 39: translation where the frames pin it).
@@ -212,23 +218,27 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
   rival = result.rival
-  if rival is not None and rival[0] < 1.0 + rules.min_rival_margin:
+  if rival is not None and rival[0] < 1.0 + rules.rival_margin and rival[1] > rules.rival_far_deg:
     return keep(f"ambiguous: another minimum {rival[1]:.2f} deg / {rival[2]:.3f} m from the "
-                f"result costs only {100 * (rival[0] - 1):.1f} % more (below "
-                f"{100 * rules.min_rival_margin:g} %)")
+                f"result costs only {100 * (rival[0] - 1):.2f} % more")
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
-  rose = [int(k) for k, (a, b) in zip(np.flatnonzero(result.used), frame_costs) if not b < a]
-  needed = votes_needed(len(frame_costs), rules.sign_level)
-  if len(frame_costs) - len(rose) < needed:
+  views = _distinct_views(result, frames, rules)  # indices into frame_costs
+  rose = [int(np.flatnonzero(result.used)[k]) for k in views
+          if not frame_costs[k][1] < frame_costs[k][0]]
+  needed = votes_needed(len(views), rules.sign_level)
+  if len(views) - len(rose) < needed:
     return keep(f"the cost of frame(s) {', '.join(map(str, rose))} did not fall: "
-                f"{len(frame_costs) - len(rose)} of {len(frame_costs)} agree, {needed} needed "
+                f"{len(views) - len(rose)} of {len(views)} agree, {needed} needed "
                 f"(pooled {c0:.4f} -> {c1:.4f})")
   if subsets and subsets["rot_deg"] > rules.max_subset_deg:
     return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                 f"{subsets['trans_m']:.3f} m")
-  if len(frame_costs) < rules.min_frames:
-    return keep(f"{len(frame_costs)} frame(s) cannot vouch for the result (cost {c0:.4f} -> "
+  if len(views) < rules.min_frames:
+    repeats = f" ({len(frame_costs) - len(views)} repeat another's view)" if (
+        len(views) < len(frame_costs)) else ""
+    return keep(f"{len(views)} distinct frame(s){repeats} cannot vouch for the result (cost "
+                f"{c0:.4f} -> "
                 f"{c1:.4f}; T_levels holds it): calibrate {rules.min_frames} or more frames of "
                 f"the rig together, or lower min_frames (register --min-frames)")
   caveat = ("; one frame is weak evidence: calibrate several frames of the rig together"
@@ -239,6 +249,35 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
                    c0, c1, sigma, weak, subsets, frame_costs)
   return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}{caveat}", T, c0, c1, sigma,
                  weak, subsets, frame_costs)
+
+
+def _thumbnail(image: np.ndarray, factor: int = 8) -> np.ndarray:
+  """Grayscale [h, w] in [0, 1] of an RGB image, area-downsampled by factor."""
+  g = np.asarray(image, np.float64).mean(-1) / 255.0
+  h, w = (g.shape[0] // factor) * factor, (g.shape[1] // factor) * factor
+  return g[:h, :w].reshape(h // factor, factor, w // factor, factor).mean((1, 3))
+
+
+def _distinct_views(result: Calibration, frames: Sequence[Frame], rules: CheckConfig
+                    ) -> list[int]:
+  """Indices (among the used frames) of the frames that do not repeat an earlier one's view:
+  the same T_init (1 mm, 0.01 deg) and an image whose 1/8-scale grayscale differs from the
+  earlier's by less than repeat_difference on average (a parked vehicle's frames of one
+  camera: 0.003-0.010 on tri_dgp; distinct KITTI frames 0.21-0.32)."""
+  used = np.flatnonzero(result.used)
+  kept: list[int] = []
+  for k, f in enumerate(used):
+    for j in kept:
+      g = used[j]
+      D = np.linalg.inv(np.asarray(frames[g].T_init)) @ np.asarray(frames[f].T_init)
+      if (np.linalg.norm(D[:3, 3]) < 1e-3 and geodesic_deg(D[:3, :3]) < 1e-2
+          and frames[f].image.shape == frames[g].image.shape
+          and np.abs(_thumbnail(frames[f].image) - _thumbnail(frames[g].image)).mean()
+          < rules.repeat_difference):
+        break
+    else:
+      kept.append(k)
+  return kept
 
 
 def votes_needed(n: int, level: float) -> int:
