@@ -7,8 +7,8 @@ Table 4 (KITTI -> nuScenes) is the same benchmark evaluated with a model trained
 The data is the official v1.0-test split (150 scenes), CAM_FRONT only, with night scenes dropped
 (description contains "night"). There is one pair per keyframe sample: the CAM_FRONT keyframe
 image and its LIDAR_TOP keyframe, plus 3 sweeps each way at stride 4. Each sweep loses its ego box
-(|x| < 0.8, |y| < 2.7 m) and moves into the keyframe LiDAR frame (data/readers/nuscenes.py). The cloud is
-voxelized at 0.3 m and subsampled to 40,960 points (CorrI2P; CoFiI2P uses 0.2 m and 20,480).
+(|x| < 0.8, |y| < 2.7 m) and moves into the keyframe LiDAR frame (data/readers/nuscenes.py). The
+cloud is voxelized at 0.3 m and subsampled to 40,960 points (CorrI2P; CoFiI2P uses 0.2 m and 20,480).
 It is perturbed as in KITTI, seeded by the sample index. The image drops its top 100 rows, is
 scaled by 0.2 to 160x320, and is then scaled and cropped to 154x322 for the 14-px patches.
 Computed: the same as configs/eval/kitti_odometry.py (RTE, geodesic and Euler-sum RRE, mean and

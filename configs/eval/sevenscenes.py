@@ -5,8 +5,8 @@ r"""7-Scenes relocalization against a depth map (paper Table 2; eval_protocols.m
 
 The queries are every frame of the official TestSplit.txt sequences, one image each (640x480,
 scaled and cropped to the 392x518 aspect bucket). The scan is the scene's map: the depth of every
-10th TrainSplit.txt frame, fused into 2 cm voxel centroids in the world frame (data/readers/sevenscenes.py,
-depth_maps.MapConfig; cached under cache_dir). The map gets a random 50,000-point budget per
+10th TrainSplit.txt frame, fused into 2 cm voxel centroids in the world frame
+(data/readers/sevenscenes.py, depth_maps.MapConfig; cached under cache_dir). The map gets a random 50,000-point budget per
 query, seeded by the query index. It is not perturbed: the model gets no initial pose, and the
 world frame is the map's.
 The ground truth is the dataset's KinectFusion ("dSLAM") poses with the depth intrinsics (focal

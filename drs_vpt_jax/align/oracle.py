@@ -6,8 +6,8 @@ on features computed from a rendered scene's geometry instead of the network's. 
   - the rendered view's inverse depth and camera-frame normal at image resolution, blurred by a
     Gaussian as wide as the level's cell (band-limited, so that a cell grid holds it);
   - image side: that map read at each cell's image position a d + b
-    (`models.heads.pyramid.level_pixel_maps`, passed in) by bilinear interpolation (NumPy, independent of
-    `geometry.map_intrinsics`);
+    (`models.heads.pyramid.level_pixel_maps`, passed in) by bilinear interpolation (NumPy,
+    independent of `geometry.map_intrinsics`);
   - point side, `point_side="cells"`: the cell grid itself read where each scan point's true
     pixel u = pi(K, T_gt P) falls on it, (u - b) / a (NumPy): every residual is exactly 0 at
     the truth, so any drift from there is the path's (pixel centres, level intrinsics, the

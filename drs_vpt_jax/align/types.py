@@ -1,4 +1,5 @@
-"""The refinement's static settings (AlignConfig) and one pyramid level's features (PyramidLevel)."""
+"""The refinement's static settings (AlignConfig) and one pyramid level's features
+(PyramidLevel)."""
 
 from __future__ import annotations
 

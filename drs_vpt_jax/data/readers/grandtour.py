@@ -26,8 +26,8 @@ read with the `zarr` package (docs/data.md). Conventions, as those two agree:
 Choices: one item per (scan, camera) whose nearest image lies within `max_gap_ms` (50 ms: half
 the cameras' 10 Hz period), others counted in `skipped`; a LiDAR is named by its release
 aliases ("hesai": hesai_points_undistorted, hesai_undistorted or hesai, the first present);
-images are undistorted to pinhole ones (data/readers/undistort.py; the HDR and Alphasense cameras are
-equidistant fisheyes).
+images are undistorted to pinhole ones (data/readers/undistort.py; the HDR and Alphasense
+cameras are equidistant fisheyes).
 """
 
 from __future__ import annotations
