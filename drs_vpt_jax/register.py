@@ -237,9 +237,9 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--frames", help="items of --source: i,j,k or start:stop (default all)")
   p.add_argument("--min-frames", type=int, default=3,
                  help="classical mode: distinct frames a result needs to be accepted (1 "
-                 "judges one frame alone: of single frames' accepted results 0 of 43 were "
-                 "worse than their start on the shared KITTI folders, 3 of 3 on tri_dgp; "
-                 "benchmarks/RESULTS.md, 'Classical mode on a second rig')")
+                 "judges one frame alone: on the shared KITTI and tri_dgp frames 0 of 35 "
+                 "accepted single-frame results were worse than their start, 33-100 %% "
+                 "refused; benchmarks/RESULTS.md, 'Classical mode on a second rig')")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")

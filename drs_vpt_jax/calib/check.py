@@ -24,7 +24,8 @@ better than its start:
     fewer frames, a camera axis' translation is refined where `min_translation_frames` frames
     were solved and its sigma is below `max_translation_sigma`, else kept (`t_x (kept)`);
   - another minimum of the search (a start that ended `rival_apart_deg` / `rival_apart_m`
-    from the winner) costing less than (1 + `min_rival_margin`) x the winner's: ambiguous;
+    from the winner) farther than `rival_far_deg` and costing less than (1 + `rival_margin`)
+    x the winner's (for one distinct frame `single_rival_*`): ambiguous, refused;
   - agreement of independent subsets: each frame alone votes whether the result is better
     than the start (its own cost falls, on the map the search ran on: the oriented one below
     a rig; the tests above use the plain chamfer map, `_problem`), and the votes must pass a
@@ -86,6 +87,11 @@ class CheckConfig:
   # 1-2 deg away: benchmarks/RESULTS.md, "Classical mode on a second rig").
   rival_margin: float = 0.0035
   rival_far_deg: float = 1.5
+  # One distinct frame has no other view to break a valley's tie: its rival may lie no nearer
+  # than single_rival_far_deg at (1 + single_rival_margin) x the cost (tri_dgp CAMERA_05/06's
+  # accepted single frames were worse with rivals 0.70-0.79 deg away at 0.07-0.44 % more).
+  single_rival_margin: float = 0.005
+  single_rival_far_deg: float = 0.6
   # Frames that repeat another's view (a parked vehicle's: the same T_init and nearly the same
   # image, `_distinct_views`) are one frame for the votes and min_frames.
   repeat_difference: float = 0.03
@@ -217,13 +223,15 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
+  views = _distinct_views(result, frames, rules)  # indices into frame_costs
+  margin, far = ((rules.single_rival_margin, rules.single_rival_far_deg) if len(views) == 1
+                 else (rules.rival_margin, rules.rival_far_deg))
   rival = result.rival
-  if rival is not None and rival[0] < 1.0 + rules.rival_margin and rival[1] > rules.rival_far_deg:
+  if rival is not None and rival[0] < 1.0 + margin and rival[1] > far:
     return keep(f"ambiguous: another minimum {rival[1]:.2f} deg / {rival[2]:.3f} m from the "
                 f"result costs only {100 * (rival[0] - 1):.2f} % more")
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
-  views = _distinct_views(result, frames, rules)  # indices into frame_costs
   rose = [int(np.flatnonzero(result.used)[k]) for k in views
           if not frame_costs[k][1] < frame_costs[k][0]]
   needed = votes_needed(len(views), rules.sign_level)
