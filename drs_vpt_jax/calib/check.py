@@ -58,7 +58,7 @@ import numpy as np
 from drs_vpt_jax import geometry as geo
 from drs_vpt_jax.align.gauss_newton import accumulate_normal_equations, batched
 from drs_vpt_jax.align.types import PyramidLevel
-from drs_vpt_jax.calib import solve
+from drs_vpt_jax.calib import image_edges, solve
 from drs_vpt_jax.calib.config import RIG_FRAMES, ClassicalConfig
 from drs_vpt_jax.calib.solve import Calibration, Frame
 from drs_vpt_jax.evaluation.metrics import geodesic_deg
@@ -260,10 +260,10 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
 
 
 def _thumbnail(image: np.ndarray, factor: int = 8) -> np.ndarray:
-  """Grayscale [h, w] in [0, 1] of an RGB image, area-downsampled by factor."""
-  g = np.asarray(image, np.float64).mean(-1) / 255.0
+  """Luma [h, w] in [0, 1] of an RGB image, area-downsampled by factor (image_edges')."""
+  g = image_edges.grayscale(image)
   h, w = (g.shape[0] // factor) * factor, (g.shape[1] // factor) * factor
-  return g[:h, :w].reshape(h // factor, factor, w // factor, factor).mean((1, 3))
+  return image_edges._downsample(g[:h, :w], factor)
 
 
 def _distinct_views(result: Calibration, frames: Sequence[Frame], rules: CheckConfig
@@ -271,8 +271,9 @@ def _distinct_views(result: Calibration, frames: Sequence[Frame], rules: CheckCo
   """Indices (among the used frames) of the frames that do not repeat an earlier one's view:
   the same T_init (1 mm, 0.01 deg) and an image whose 1/8-scale grayscale differs from the
   earlier's by less than repeat_difference on average (a parked vehicle's frames of one
-  camera: 0.003-0.010 on tri_dgp; distinct KITTI frames 0.21-0.32)."""
+  camera: 0.002-0.010 on tri_dgp; distinct KITTI frames 0.21-0.32)."""
   used = np.flatnonzero(result.used)
+  thumbnail = functools.cache(lambda f: _thumbnail(frames[f].image))  # only where compared
   kept: list[int] = []
   for k, f in enumerate(used):
     for j in kept:
@@ -280,8 +281,7 @@ def _distinct_views(result: Calibration, frames: Sequence[Frame], rules: CheckCo
       D = np.linalg.inv(np.asarray(frames[g].T_init)) @ np.asarray(frames[f].T_init)
       if (np.linalg.norm(D[:3, 3]) < 1e-3 and geodesic_deg(D[:3, :3]) < 1e-2
           and frames[f].image.shape == frames[g].image.shape
-          and np.abs(_thumbnail(frames[f].image) - _thumbnail(frames[g].image)).mean()
-          < rules.repeat_difference):
+          and np.abs(thumbnail(f) - thumbnail(g)).mean() < rules.repeat_difference):
         break
     else:
       kept.append(k)

@@ -34,6 +34,7 @@ from drs_vpt_jax.align.refine import level_intrinsics
 from drs_vpt_jax.calib import image_edges, scan_edges
 from drs_vpt_jax.calib.config import FREE, FROZEN, RIG_FRAMES, ClassicalConfig, check_inputs
 from drs_vpt_jax.calib.starts import start_poses
+from drs_vpt_jax.evaluation.metrics import geodesic_deg
 
 
 class Frame(NamedTuple):
@@ -183,8 +184,7 @@ def _rival(T_last: np.ndarray, cost: np.ndarray, best: int, apart_deg: float, ap
            ) -> tuple[float, float, float] | None:
   """(cost ratio, rotation deg, translation m) of the cheapest start result [S, F, 4, 4] whose
   frame 0 ends more than apart_deg or apart_m from the winner's (finite costs only)."""
-  R = np.einsum("sji,jk->sik", T_last[:, 0, :3, :3], T_last[best, 0, :3, :3])
-  rot = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+  rot = geodesic_deg(np.swapaxes(T_last[:, 0, :3, :3], -1, -2) @ T_last[best, 0, :3, :3])
   trans = np.linalg.norm(T_last[:, 0, :3, 3] - T_last[best, 0, :3, 3], axis=1)
   apart = np.isfinite(cost) & ((rot > apart_deg) | (trans > apart_m))
   if not apart.any():

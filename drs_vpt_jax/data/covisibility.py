@@ -40,15 +40,22 @@ WINDOW = 50
 DEFAULT_CACHE = os.path.join("~", ".cache", "drs_vpt_jax", "covisibility")
 
 
-def subsample_depth(depth: np.ndarray, K: np.ndarray, long_side: int = 224
-                    ) -> tuple[np.ndarray, np.ndarray]:
-  """Every step-th pixel (offset step // 2) and the K of that grid: u' = (u - off) / step."""
-  step = max(1, int(np.ceil(max(depth.shape) / long_side)))
-  off = step // 2
+def grid(image_hw: tuple[int, int], K: np.ndarray, long_side: int = 224
+         ) -> tuple[int, np.ndarray]:
+  """The covisibility grid of an image: every step-th pixel (offset step // 2) for a long side
+  of about long_side, and its K: u' = (u - off) / step."""
+  step = max(1, int(np.ceil(max(image_hw) / long_side)))
   K = np.asarray(K, np.float64).copy()
   K[:2, :2] /= step
-  K[:2, 2] = (K[:2, 2] - off) / step
-  return depth[off::step, off::step], K
+  K[:2, 2] = (K[:2, 2] - step // 2) / step
+  return step, K
+
+
+def subsample_depth(depth: np.ndarray, K: np.ndarray, long_side: int = 224
+                    ) -> tuple[np.ndarray, np.ndarray]:
+  """The depth map at its covisibility `grid` and that grid's K."""
+  step, K = grid(depth.shape, K, long_side)
+  return depth[step // 2::step, step // 2::step], K
 
 
 def overlap(depth_i: np.ndarray, K_i: np.ndarray, T_world_i: np.ndarray, depth_j: np.ndarray,
@@ -177,10 +184,7 @@ def scan_depth(scan, long_side: int = 224) -> tuple[np.ndarray, np.ndarray]:
   """(z-buffer [h, w] of a reader's `Scan` (readers.base: points, T_cam_scan, its camera's K
   and image size) in that camera at the covisibility grid, the grid's K)."""
   h, w = scan.image_hw
-  step = max(1, int(np.ceil(max(h, w) / long_side)))
-  K = np.asarray(scan.K, np.float64).copy()
-  K[:2, :2] /= step
-  K[:2, 2] = (K[:2, 2] - step // 2) / step
+  step, K = grid((h, w), scan.K, long_side)
   hw = (-(-h // step), -(-w // step))
   T = np.asarray(scan.T_cam_scan, np.float64)
   cam = np.asarray(scan.points, np.float64) @ T[:3, :3].T + T[:3, 3]

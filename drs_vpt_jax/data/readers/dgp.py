@@ -155,10 +155,9 @@ class DGP(Sequence):
   def image_view(self, i: int) -> ImageView:
     _, folder, image, _, _, K = self._items[i]
     path = os.path.join(folder, image["filename"])
-    pixels = read_image(path, DATASET)
-    if self._image_hw(i)[0] and pixels.shape[:2] != self._image_hw(i):
-      raise BadSample(f"{DATASET}: image {path} is {pixels.shape[:2]}, its datum says "
-                      f"{self._image_hw(i)}")
+    pixels, hw = read_image(path, DATASET), self._image_hw(i)
+    if hw[0] and pixels.shape[:2] != hw:
+      raise BadSample(f"{DATASET}: image {path} is {pixels.shape[:2]}, its datum says {hw}")
     return ImageView(pixels, K, f"{self.camera}/{os.path.basename(path).rsplit('.', 1)[0]}")
 
   def scan(self, i: int) -> Scan:
@@ -179,7 +178,8 @@ class DGP(Sequence):
       raise BadSample(f"{DATASET}: sweep {path} holds no points")
     intensity = (data[:, columns.index("INTENSITY")].astype(np.float32)
                  if "INTENSITY" in columns else None)
-    hw = self._image_hw(i) if self._image_hw(i)[0] else read_image_hw(
-        os.path.join(folder, image["filename"]), DATASET)
+    hw = self._image_hw(i)
+    if not hw[0]:
+      hw = read_image_hw(os.path.join(folder, image["filename"]), DATASET)
     return Scan(data[:, :3].astype(np.float32), T_cam_lidar, K, hw, scene,
                 f"{scene}/{os.path.basename(path).rsplit('.', 1)[0]}", intensity)
