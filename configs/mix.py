@@ -52,7 +52,8 @@ def _base() -> ml_collections.ConfigDict:
                  # Wall-clock seconds of training (from the first step) after which the run
                  # ends as at its last step (evaluation, checkpoint, pictures); None: no limit.
                  time_limit_s=config_dict.placeholder(float),
-                 gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0))
+                 gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0,
+                                near_fraction=0.0, near_rot_deg=2.0, near_trans_m=0.1))
   return c
 
 
@@ -146,18 +147,23 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # head then learnt nothing, benchmarks/RESULTS.md): the head learns from its terms, the
   # refinement from L_reproj, half of it started near the truth (PixLoc's training starts).
   c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2,
-                 gt_starts=dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0))
+                 gt_starts=dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0, near_fraction=0.0,
+                                near_rot_deg=2.0, near_trans_m=0.1))
 
 
 def _synthetic_long(c: ml_collections.ConfigDict) -> None:
   """`synthetic` for `make train-long` (about 1.5 hours on 2 quiet CPU cores at 1.9 steps/s,
   measured 2026-12-24; resumable): 10,000 training scenes, each rendered once into the scene
-  cache and seen about twice with fresh perturbations, and 6.7x the steps; evaluations every
-  2,000 steps."""
+  cache and seen about twice with fresh perturbations, 6.7x the steps, half of the
+  ground-truth starts near the truth; evaluations every 2,000 steps."""
   _synthetic(c)
   c.data.sources.synthetic.size = 10_000
   c.optim.update(total_steps=10_000, warmup_steps=300)
   c.train.update(steps=10_000, checkpoint_every=500, keep=2)
+  # Half of the ground-truth starts within 2 deg / 0.1 m: the wide ones alone trained the basin
+  # but left the energy flat at the truth (2.45 deg / 0.139 m drift after 10,000 steps; 1,500
+  # steps of near starts took it to 1.14 deg / 0.036 m, benchmarks/RESULTS.md).
+  c.train.gt_starts.near_fraction = 0.5
   c.eval.every = 2_000
 
 

@@ -97,26 +97,31 @@ def _directions(key: jax.Array, n: int, dtype) -> jax.Array:
 
 
 def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_rot_deg: float,
-                        max_trans_m: float) -> tuple[jax.Array, jax.Array]:
+                        max_trans_m: float, near_fraction: float = 0.0, near_rot_deg: float = 2.0,
+                        near_trans_m: float = 0.1) -> tuple[jax.Array, jax.Array]:
   """Refinement starts near the truth (PixLoc's training starts) for a `fraction` of the batch.
 
   T_gt [B, 4, 4] moved on the left (camera frame) by a rotation about a uniform axis by
-  U(0, max_rot_deg) and a translation in a uniform direction of length U(0, max_trans_m).
+  U(0, max_rot_deg) and a translation in a uniform direction of length U(0, max_trans_m); a
+  `near_fraction` of them by U(0, near_rot_deg) and U(0, near_trans_m) instead (the wide range
+  trains the basin, the near one the precision at the truth).
   Returns T_start [B, 4, 4] and use_start [B] bool (Bernoulli(fraction)).
   """
-  k_use, k_axis, k_angle, k_dir, k_len = jax.random.split(key, 5)
+  k_use, k_near, k_axis, k_angle, k_dir, k_len = jax.random.split(key, 6)
   b, dtype = T_gt.shape[0], T_gt.dtype
-  angle = jnp.deg2rad(max_rot_deg) * jax.random.uniform(k_angle, (b, 1), dtype)
-  length = max_trans_m * jax.random.uniform(k_len, (b, 1), dtype)
+  near = jax.random.bernoulli(k_near, near_fraction, (b, 1))
+  max_angle = jnp.deg2rad(jnp.where(near, near_rot_deg, max_rot_deg))
+  angle = max_angle * jax.random.uniform(k_angle, (b, 1), dtype)
+  length = jnp.where(near, near_trans_m, max_trans_m) * jax.random.uniform(k_len, (b, 1), dtype)
   delta = geo.make_pose(geo.so3_exp(_directions(k_axis, b, dtype) * angle),
                         _directions(k_dir, b, dtype) * length)
   return geo.matmul(delta, T_gt), jax.random.bernoulli(k_use, fraction, (b,))
 
 
 def make_train_step(model, tx: PackedTransformation, schedule, loss_config, gt_starts=None):
-  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (fraction, max_rot_deg,
-  max_trans_m) starts that fraction of the refinements near the ground truth instead of at the
-  head's pose."""
+  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (the keyword
+  arguments of `ground_truth_starts`) starts that fraction of the refinements near the ground
+  truth instead of at the head's pose."""
   def step(state, batch):
     rng, dropout = jax.random.split(jax.random.wrap_key_data(state["rng"]))
     starts = {}

@@ -21,3 +21,15 @@ def test_starts_stay_within_their_ranges_and_fraction():
   T0, use0 = train.ground_truth_starts(jax.random.key(1), T_gt[:8], 1.0, 0.0, 0.0)
   np.testing.assert_allclose(T0, T_gt[:8], atol=1e-6)
   assert bool(jnp.all(use0))
+
+
+def test_near_share_stays_within_the_near_range():
+  T_gt = jnp.broadcast_to(jnp.eye(4), (4000, 4, 4))
+  T, use = train.ground_truth_starts(jax.random.key(2), T_gt, 1.0, 15.0, 1.0, near_fraction=0.5,
+                                     near_rot_deg=2.0, near_trans_m=0.1)
+  rot = np.rad2deg(np.asarray(geo.rotation_angle(geo.rotation(T))))
+  trans = np.linalg.norm(np.asarray(geo.translation(T)), axis=-1)
+  near = (rot <= 2.0 + 1e-3) & (trans <= 0.1 + 1e-5)
+  # Near starts all qualify; a wide one lands in both near bounds with p = 2/15 * 0.1.
+  assert 0.48 < near.mean() < 0.54
+  assert rot.max() <= 15.0 + 1e-3 and trans.max() <= 1.0 + 1e-5 and bool(jnp.all(use))
