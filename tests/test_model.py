@@ -1,5 +1,7 @@
 """The whole DRS-VPT model (tiny preset): shapes, compilation per bucket, gradients."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -151,3 +153,25 @@ def test_detach_start_stops_the_refinements_gradient_at_the_heads_pose():
     assert float(jnp.abs(g[1]).max()) > 0.0  # the element that keeps the head's pose
     if u is not None:
       assert float(jnp.abs(g[0]).max()) == 0.0  # the element started at T_start
+
+
+@pytest.mark.parametrize("tokens", ["input", "sonata+input"])
+def test_point_tokens_from_sonatas_inputs(tokens):
+  """point_tokens="input": the scan pose head sees Sonata's inputs, not its features (changing
+  Sonata's params leaves it and moves only the fused per-point outputs); "sonata+input": both,
+  the inputs through the trunk's point_input_embed."""
+  config = dataclasses.replace(TINY, point_tokens=tokens)
+  p = drs_vpt.init_params(config, jax.random.key(1))
+  assert ("point_input_embed" in p["params"]["trunk"]) == (tokens == "sonata+input")
+  images, K, _ = drs_vpt.example_inputs(config, batch=1, views=1, image_hw=(42, 56))
+  scan = _batch([900], seed=3)
+  apply = jax.jit(lambda p: drs_vpt.DRSVPT(config).apply(p, images, K, scan, align=False))
+  moved = jax.tree.map(lambda x: x, p)
+  moved["params"]["sonata"] = jax.tree.map(lambda x: x * 1.5 + 0.1, p["params"]["sonata"])
+  a, b = apply(p), apply(moved)
+  same = np.allclose(a.scan.quat, b.scan.quat, atol=1e-6) and np.allclose(
+      a.scan.t_tilde, b.scan.t_tilde, atol=1e-6)
+  assert same == (tokens == "input")
+  assert not np.allclose(a.scan.points_tilde, b.scan.points_tilde, atol=1e-4)
+  with pytest.raises(ValueError, match="point_tokens"):
+    drs_vpt.DRSVPTConfig(point_tokens="raw")

@@ -2,7 +2,8 @@
 
     images [B, V, H, W, 3] (ImageNet-normalised)  -> DINOv2 (frozen)          -> image tokens
     scan (host dict, `ptv3_host.prepare.prepare_scan`, batched) -> Sonata     -> voxel features
-    trunk(image tokens, point tokens = voxel features at token_voxel, log scene scale)
+    trunk(image tokens, point tokens = voxel features at token_voxel (or Sonata's inputs
+          there, `point_tokens`), log scene scale)
     image heads: DPT (rays, depth, confidence, mask) and pose per view; scale from the token
     scan heads:  gated fusion per voxel -> X~^P + W^P; scan pose (Q^P, t~^P) from point tokens
     pyramids:    3 levels of D-d features + confidences for view 0 and for the voxels
@@ -42,6 +43,7 @@ from drs_vpt_jax.utils.config import replace_nested
 from drs_vpt_jax.utils.tree import flat_shapes
 
 Array = jax.Array
+POINT_TOKENS = ("sonata", "input", "sonata+input")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,10 +68,20 @@ class DRSVPTConfig:
   # solver's gradient from a far-off start swamps the head's (benchmarks/RESULTS.md).
   detach_start: bool = False
   num_point_tokens: int = 5000  # host side: `prepare_scan(num_tokens=...)`
+  # What the trunk's point tokens are made of: "sonata", Sonata's features at the token voxels
+  # (the paper); "input", Sonata's input features there (coord / scene scale, normal) instead;
+  # "sonata+input", both, the inputs through their own embedding. A frozen random Sonata keeps
+  # the tokens' absolute positions poorly, and a pose head on its features does not generalise
+  # from seen scans to new ones where one on the inputs does (benchmarks/head_probe.py).
+  point_tokens: str = "sonata"
   token_order: str = "hilbert"
   dtype: Any = jnp.float32  # compute dtype of the encoder (see with_compute_dtype)
   query_block: int = 256  # the encoder's CPU attention blocking (models/attention.py)
   attention: str = "auto"  # the encoder's attention (models/attention.py)
+
+  def __post_init__(self):
+    if self.point_tokens not in POINT_TOKENS:
+      raise ValueError(f"point_tokens must be one of {POINT_TOKENS}, got {self.point_tokens!r}")
 
   def with_attention(self, implementation: str) -> DRSVPTConfig:
     """Encoder, Sonata and trunk on one attention implementation (models/attention.py)."""
@@ -280,9 +292,13 @@ class DRSVPT(nn.Module):
     c = self.config
     image_hw = images.shape[2:4]
     voxel_features = self._encode_scan(scan, deterministic)  # [B, N_0, point_dim]
-    point_tokens = gather_rows(voxel_features, scan["token_voxel"])
+    sonata_tokens, input_tokens = (gather_rows(x, scan["token_voxel"])
+                                   for x in (voxel_features, scan["feat"]))
+    point_tokens, point_inputs = {"sonata": (sonata_tokens, None),
+                                  "input": (input_tokens, None),
+                                  "sonata+input": (sonata_tokens, input_tokens)}[c.point_tokens]
     trunk = Trunk(c.trunk, name="trunk")(self._encode_images(images), point_tokens,
-                                         scan["token_valid"], scan["log_scale"])
+                                         scan["token_valid"], scan["log_scale"], point_inputs)
     views, (image_features, image_weights) = self._image_heads(trunk.image_hooks, image_hw)
     scale = ScaleHead(c.scale_width, name="scale_head")(trunk.scale_token)
 

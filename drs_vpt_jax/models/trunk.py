@@ -9,7 +9,8 @@ cloud branch. Token layout, per scene:
     output is also DPT hook 0) -> `proj_embed` 1024 -> 768; view 0 gets the base-frame
     embedding, MapAnything's constant sinusoid row 0 = [0, 1, 0, 1, ...];
   - point tokens: Sonata features -> `point_norm` -> `point_proj` 1024 -> 768, plus the embedded
-    scene-scale term log(s) through a zero-initialised per-channel gate `scale_gate`;
+    scene-scale term log(s) through a zero-initialised per-channel gate `scale_gate` (and,
+    off in the paper, `point_input_embed` of extra per-token inputs);
   - the scale token: a learned 1024-vector through `proj_embed` (as MapAnything);
   - `depth` pre-norm blocks (no LayerScale, no positional encoding), alternating global
     attention over every token (padded point tokens masked as keys) and local attention inside
@@ -125,9 +126,11 @@ class Trunk(nn.Module):
 
   @nn.compact
   def __call__(self, image_tokens: Array, point_tokens: Array, point_valid: Array,
-               log_scale: Array) -> TrunkOutput:
+               log_scale: Array, point_inputs: Array | None = None) -> TrunkOutput:
     """image_tokens [B, V, h, w, image_dim] (DINOv2, final-normed); point_tokens
-    [B, T, point_dim] with point_valid [B, T]; log_scale [B] (log of the scene scale)."""
+    [B, T, point_dim] with point_valid [B, T]; log_scale [B] (log of the scene scale);
+    point_inputs [B, T, C], if given, embedded by `point_input_embed` and added to the point
+    tokens (Sonata's input features there: see DRSVPTConfig.point_tokens)."""
     c = self.config
     b, v, h, w, _ = image_tokens.shape
     t = point_tokens.shape[1]
@@ -140,6 +143,8 @@ class Trunk(nn.Module):
     scale = jnp.broadcast_to(proj(scale_token), (b, 1, c.dim))
     points = nn.Dense(c.dim, name="point_proj")(layer_norm("point_norm")(point_tokens))
     points = points + ScaleEmbedding(c.dim, name="scale_embed")(log_scale)[:, None]
+    if point_inputs is not None:
+      points = points + nn.Dense(c.dim, name="point_input_embed")(point_inputs)
     mask = jnp.concatenate([jnp.ones((b, v * h * w), bool), point_valid,
                             jnp.ones((b, 1), bool)], 1)
     x = jnp.where(mask[..., None], jnp.concatenate([images, points, scale], 1), 0.0)
