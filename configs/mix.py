@@ -121,8 +121,10 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # No pretrained weights here: the image encoder trains. Sonata stays at its random
   # initialisation (its backward would be 2/3 of the CPU step; its random features still
   # describe local geometry, and the fusion, trunk and point pyramid above it train).
+  # point_tokens="input" (the trunk's point tokens from Sonata's inputs instead of its random
+  # features, DRSVPTConfig.point_tokens) is being measured against the paper's "sonata".
   c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
-                                           "detach_start": True,
+                                           "detach_start": True, "point_tokens": "sonata",
                                            "align": {"batch_mode": "vmap"}})
   scenes = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
                 map_views=3, map_hw=(45, 60))
