@@ -8,7 +8,8 @@ and its 2-hour version `synthetic_long` for `make train-long`).
 `synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points, scans
 in their sensor's frame and an easy perturbation: yaw within 20 degrees and 1 m on the
 camera's x-z plane, 1,500 steps in about 15 minutes) and, with no
-pretrained weights here, trains the image encoder too (Sonata stays fixed, see below); its
+pretrained weights here, trains the image encoder too (Sonata stays fixed and its random
+features reach the point pyramid only, not the trunk's point tokens, see below); its
 reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py).
 `full` is the paper's recipe: ViT-L + Sonata + the 24-block trunk initialised from MapAnything
 V1 and Sonata, 4 views at 518 long side, 50k points, the wide-baseline perturbation, bf16
@@ -121,10 +122,11 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # No pretrained weights here: the image encoder trains. Sonata stays at its random
   # initialisation (its backward would be 2/3 of the CPU step; its random features still
   # describe local geometry, and the fusion, trunk and point pyramid above it train).
-  # point_tokens="input" (the trunk's point tokens from Sonata's inputs instead of its random
-  # features, DRSVPTConfig.point_tokens) is being measured against the paper's "sonata".
+  # The trunk's point tokens from Sonata's inputs (coord / scale, normal) instead of its random
+  # features (DRSVPTConfig.point_tokens; the paper's "sonata" needs its pretrained weights):
+  # the 8-scene overfit's head 0.56x / 0.92x -> 0.26x / 0.40x the prior (benchmarks/RESULTS.md).
   c.model = dict(preset="tiny", overrides={"encoder_frozen": False, "sonata_frozen": True,
-                                           "detach_start": True, "point_tokens": "sonata",
+                                           "detach_start": True, "point_tokens": "input",
                                            "align": {"batch_mode": "vmap"}})
   scenes = dict(num_views=1, image_hw=(112, 154), lidar_beams=16, lidar_steps=512,
                 map_views=3, map_hw=(45, 60))
