@@ -39,6 +39,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from drs_vpt_jax import geometry as geo
+from drs_vpt_jax import losses
 from drs_vpt_jax import train as training
 from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.heads.pose import PoseHead
@@ -141,10 +142,9 @@ def fit(train: dict, held: dict, name: str) -> dict:
 
   def loss_fn(params, x, valid, T, z):
     quat, t = probe.apply(params, x, valid)
-    quat_gt = geo.matrix_to_quat(T[:, :3, :3])
-    rot = jnp.minimum(jnp.linalg.norm(quat - quat_gt, axis=-1),
-                      jnp.linalg.norm(quat + quat_gt, axis=-1))
-    return jnp.mean(rot + jnp.linalg.norm(t - T[:, :3, 3] / z[:, None], axis=-1))
+    quat_gt, loss = geo.matrix_to_quat(T[:, :3, :3]), losses.LossConfig()
+    rot = jnp.minimum(losses.criterion(quat - quat_gt, loss), losses.criterion(quat + quat_gt, loss))
+    return jnp.mean(rot + losses.criterion(t - T[:, :3, 3] / z[:, None], loss))
 
   @jax.jit
   def step(params, opt, idx):

@@ -150,9 +150,8 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # The unrolled solver's gradient from a far-off start swamped the head's own terms (the
   # head then learnt nothing, benchmarks/RESULTS.md): the head learns from its terms, the
   # refinement from L_reproj, half of it started near the truth (PixLoc's training starts).
-  c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2,
-                 gt_starts=dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0, near_fraction=0.0,
-                                near_rot_deg=2.0, near_trans_m=0.1))
+  c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2)
+  c.train.gt_starts.fraction = 0.5
 
 
 def _synthetic_long(c: ml_collections.ConfigDict) -> None:
