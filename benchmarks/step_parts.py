@@ -56,10 +56,9 @@ def _host_parts(cfg, model_config, n: int) -> dict[str, float]:
 def _step_variant(cfg, batches, variant: str) -> float:
   """Median seconds of one step variant over `batches` (the first call compiles)."""
   import jax
-  from drs_vpt_jax import losses, train
+  from drs_vpt_jax import losses
   from drs_vpt_jax.models import drs_vpt
   from drs_vpt_jax.models.vit import normalize
-  from drs_vpt_jax.optim import OptimConfig, make_optimizer
   from drs_vpt_jax.utils.config import replace_nested
   overrides = cfg.model.overrides.to_dict()
   if variant == "encoder_frozen":
@@ -84,10 +83,8 @@ def _step_variant(cfg, batches, variant: str) -> float:
     run = jax.jit(jax.grad(loss_fn))
     call = lambda b: run(params, b)
   else:
-    tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
-    state = [train.make_state(params, tx, jax.random.key(1))]
-    step = jax.jit(train.make_train_step(model, tx, schedules["default"], loss_config,
-                                         cfg.train.gt_starts.to_dict()), donate_argnums=0)
+    step, first = train_step(cfg, model, params)
+    state = [first]
 
     def call(b):
       state[0], metrics = step(state[0], b)
@@ -99,6 +96,19 @@ def _step_variant(cfg, batches, variant: str) -> float:
     jax.block_until_ready(call(b))
     times.append(time.perf_counter() - start)
   return float(np.median(times))
+
+
+def train_step(cfg, model, params):
+  """(the config's jitted train step (state, batch) -> (state, metrics), its first state)."""
+  import jax
+  from drs_vpt_jax import losses, train
+  from drs_vpt_jax.optim import OptimConfig, make_optimizer
+  from drs_vpt_jax.utils.config import replace_nested
+  tx, schedules = make_optimizer(replace_nested(OptimConfig(), cfg.optim), params)
+  loss_config = replace_nested(losses.LossConfig(), cfg.loss)
+  step = jax.jit(train.make_train_step(model, tx, schedules["default"], loss_config,
+                                       cfg.train.gt_starts.to_dict()), donate_argnums=0)
+  return step, train.make_state(params, tx, jax.random.key(1))
 
 
 def _sonata_forward(cfg, batches) -> float:

@@ -146,6 +146,7 @@ def reprojection(out, batch: dict, config: LossConfig) -> tuple[Array, Array]:
                            strides, config.reprojection)
 
 
+@jax.named_scope("loss")
 def total_loss(out, batch: dict, config: LossConfig = LossConfig()) -> tuple[Array, dict]:
   """(L_total averaged over the batch, {term: batch mean}) for a model output with alignment."""
   terms = geometry_losses(out, GroundTruth(batch), config)

@@ -138,7 +138,8 @@ def make_train_step(model, tx: PackedTransformation, schedule, loss_config, gt_s
     (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
     grad_norm = global_norm(tx, grads)
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)  # the NaN guard: skip, keep the state
-    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+    with jax.named_scope("optimizer"):
+      updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
     new = {"step": state["step"] + 1,
            "params": keep(optax.apply_updates(state["params"], updates), state["params"]),

@@ -58,6 +58,7 @@ def _solve_batch(T: Array, points: Array, level: PyramidLevel, K: Array, damping
   return batched(lambda args: gauss_newton(*args, damping, config), (T, points, level, K), config)
 
 
+@jax.named_scope("refine")  # the refinement's ops in profiles (benchmarks/step_profile.py)
 def refine(T_init: Array, points: Array, levels: Sequence[PyramidLevel], K: Array,
            image_hw: tuple[int, int], config: AlignConfig = AlignConfig(),
            damping: Array | float = 0.0,
