@@ -97,7 +97,6 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config) -> di
           "frame_costs": verdict.frame_costs, "subsets": verdict.subsets, "accepted_rot_deg": r2,
           "accepted_trans_m": t2, "failed": bool(result.failed),
           "edge_points": [len(e.points) for e in result.edges], "rival": result.rival,
-          "held_bias_deg": verdict.held_bias_deg,
           "seconds": None if first is seconds else seconds}
 
 

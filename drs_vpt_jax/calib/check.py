@@ -23,11 +23,6 @@ better than its start:
     kept at the start and only the rotation is refined (`unconstrained: translation`); with
     fewer frames, a camera axis' translation is refined where `min_translation_frames` frames
     were solved and its sigma is below `max_translation_sigma`, else kept (`t_x (kept)`);
-  - the rotation must be separable from the translation held at the start: where an error of
-    `start_translation_m` on the held axes could move the rotation that minimises the cost by
-    more than `max_held_bias_deg` (the coupling of the Hessian, `held_translation_bias`: near
-    walls, a few centimetres of held offset are a degree of rotation), the cost test cannot
-    tell the true rotation from the one that absorbs the offset, and the result is refused;
   - another minimum of the search (a start that ended `rival_apart_deg` / `rival_apart_m`
     from the winner) farther than `rival_far_deg` and costing less than (1 + `rival_margin`)
     x the winner's (for one distinct frame `single_rival_*`): ambiguous, refused;
@@ -105,14 +100,6 @@ class CheckConfig:
   # metres, and kept at the start otherwise (issue 39: translation where the frames pin it).
   min_translation_frames: int = 3
   max_translation_sigma: float = 0.02
-  # A rotation refined with translation axes held at the start is biased by their error: the
-  # rotation that minimises the cost moves by the held axes' coupling (`held_translation_bias`).
-  # Where an error of start_translation_m there can move it by more than max_held_bias_deg,
-  # the result is refused (rendered streets with walls 2-8 m away: 2.4-7.7 deg for 20 cm, and
-  # their accepted single frames and three-frame rigs ended worse than their start in 8 of 26
-  # and 2 of 7 trials; benchmarks/RESULTS.md, "Classical mode, a held translation's bias").
-  start_translation_m: float = 0.2
-  max_held_bias_deg: float = 2.0
 
   def __post_init__(self):
     if self.min_frames < 1:
@@ -132,9 +119,6 @@ class Verdict(NamedTuple):
   # its cost (translation_falls); empty if not run
   subsets: dict
   frame_costs: list  # per used frame [cost at the start, at the result] (the votes' map)
-  # The most a start_translation_m error on the held translation axes moves the rotation
-  # (deg, `held_translation_bias`); 0 where no axis is held or nothing was solved.
-  held_bias_deg: float = 0.0
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -231,7 +215,6 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   elif kept.any():
     weak = tuple(dict.fromkeys(weak + tuple(f"t_{a} (kept)" for a, k in zip("xyz", kept) if k)))
-  bias = held_translation_bias(H, kept, rules.start_translation_m)
   T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, kept)
   c1, f1 = problem.cost(T)
   if problem.config != result.config:  # each frame votes on the map the search ran on
@@ -239,7 +222,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     f0, f1 = votes.cost(T_init)[1], votes.cost(T)[1]
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
-                                c0, c1, sigma, weak, subsets, frame_costs, bias)
+                                c0, c1, sigma, weak, subsets, frame_costs)
   views = _distinct_views(result, frames, rules)  # indices into frame_costs
   margin, far = ((rules.single_rival_margin, rules.single_rival_far_deg) if len(views) == 1
                  else (rules.rival_margin, rules.rival_far_deg))
@@ -247,10 +230,6 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if rival is not None and rival[0] < 1.0 + margin and rival[1] > far:
     return keep(f"ambiguous: another minimum {rival[1]:.2f} deg / {rival[2]:.3f} m from the "
                 f"result costs only {100 * (rival[0] - 1):.2f} % more")
-  if bias > rules.max_held_bias_deg:
-    return keep(f"the rotation is not separable from the translation kept at the start: "
-                f"{100 * rules.start_translation_m:g} cm of error there would move it by up to "
-                f"{bias:.2f} deg (more than {rules.max_held_bias_deg:g})")
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(np.flatnonzero(result.used)[k]) for k in views
@@ -275,24 +254,9 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if weak:
     return Verdict("unconstrained", f"unconstrained: {', '.join(weak)} (the edges hardly "
                    f"constrain it: kept at the start); cost {c0:.4f} -> {c1:.4f}{caveat}", T,
-                   c0, c1, sigma, weak, subsets, frame_costs, bias)
+                   c0, c1, sigma, weak, subsets, frame_costs)
   return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}{caveat}", T, c0, c1, sigma,
-                 weak, subsets, frame_costs, bias)
-
-
-def held_translation_bias(H: np.ndarray, kept: np.ndarray, error_m: float) -> float:
-  """The most (deg) an error of error_m metres on the held translation axes (kept [3], camera
-  frame) moves the rotation that minimises a cost of Gauss-Newton Hessian H [6, 6] (twist v,
-  omega) over the free parameters (the rotation and the translation axes not kept): the
-  largest singular value of the rotation rows of H_ff^-1 H_fk, times error_m."""
-  kept = np.asarray(kept, bool)
-  if not kept.any():
-    return 0.0
-  free = np.concatenate([~kept, np.ones(3, bool)])
-  held = np.concatenate([kept, np.zeros(3, bool)])
-  coupling = np.linalg.lstsq(H[np.ix_(free, free)], H[np.ix_(free, held)], rcond=None)[0]
-  rotation = coupling[-3:]  # the free block ends with the three rotation rows
-  return float(np.degrees(np.linalg.svd(rotation, compute_uv=False)[0] * error_m))
+                 weak, subsets, frame_costs)
 
 
 def _thumbnail(image: np.ndarray, factor: int = 8) -> np.ndarray:
