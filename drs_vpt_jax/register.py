@@ -237,9 +237,10 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--frames", help="items of --source: i,j,k or start:stop (default all)")
   p.add_argument("--min-frames", type=int, default=3,
                  help="classical mode: distinct frames a result needs to be accepted (1 "
-                 "judges one frame alone: on the shared KITTI and tri_dgp frames 0 of 35 "
-                 "accepted single-frame results were worse than their start, 33-100 %% "
-                 "refused; benchmarks/RESULTS.md, 'Classical mode on a second rig')")
+                 "judges one frame alone: on the shared KITTI and tri_dgp frames, where its "
+                 "rules were tuned, 0 of 35 accepted single-frame results were worse than "
+                 "their start, 33-100 %% refused; on rendered streets never tuned on, 15 of 55 "
+                 "were worse; benchmarks/RESULTS.md, 'Classical mode on rendered streets')")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")
