@@ -17,6 +17,12 @@ the way). No image. Token features, per `--features` entry:
   sonata_coord    sonata, plus coord / scale
   sonata_plus_input  sonata through the LayerNorm and Dense, plus its own Dense of input
                   (the model's `point_input_embed`)
+  trunk           with `--checkpoint`: that trained model's trunk outputs at the point tokens
+                  (what its scan-pose head reads; the image enters through the trunk)
+
+With `--checkpoint DIR` (a training workdir) the examples, Sonata and the model are that run's
+(its config replaces `--config`): whether the trained trunk still carries what the inputs
+carry tells a head that cannot read it from one whose trunk lost it.
 
 Prints JSON: per features, the held-out and the seen (training) head medians, p90 and their
 ratios to the prior (the unperturbed extrinsic). Answers whether the plateau is the features or
@@ -44,7 +50,7 @@ from drs_vpt_jax import train as training
 from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.heads.pose import PoseHead
 from drs_vpt_jax.models.ptv3 import Sonata
-from drs_vpt_jax.models.vit import Block, ViTConfig, layer_norm
+from drs_vpt_jax.models.vit import Block, ViTConfig, layer_norm, normalize
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic")
 _TRAIN = flags.DEFINE_integer("train", 2000, "training examples to cache (one per scene)")
@@ -55,14 +61,24 @@ _DIM = flags.DEFINE_integer("dim", 64, "probe width")
 _FEATURES = flags.DEFINE_list("features", ["sonata", "input", "sonata_fourier"], "variants")
 _FREQUENCIES = flags.DEFINE_integer("frequencies", 6, "octaves of the Fourier features")
 _SEED = flags.DEFINE_integer("seed", 0, "probe seed")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "a training workdir (features 'trunk')")
 
 
-def cache_tokens(cfg, model_config, count: int, split: str) -> dict[str, np.ndarray]:
+def cache_tokens(cfg, model_config, count: int, split: str, params=None
+                 ) -> dict[str, np.ndarray]:
   """Per example: Sonata's token features, the input features at the tokens, token_valid,
-  T_cam0_scan, the prior and the scene scale (mean distance of the scan from camera 0)."""
+  T_cam0_scan, the prior and the scene scale (mean distance of the scan from camera 0); with
+  trained `params`, also the trunk's point outputs ("trunk")."""
   train_pipe, evals = training.build_pipelines(cfg, model_config)
   pipe = train_pipe if split == "train" else evals[0][1]
-  params = drs_vpt.init_params(model_config, jax.random.key(cfg.seed))["params"]
+  trained = params is not None
+  if not trained:
+    params = drs_vpt.init_params(model_config, jax.random.key(cfg.seed))["params"]
+  model = drs_vpt.DRSVPT(model_config)
+  trunk = jax.jit(lambda b: model.apply(
+      {"params": params}, normalize(b["images"]), b["intrinsics"], b["scan"], align=False,
+      capture_intermediates=lambda m, _: m.name == "trunk",
+      mutable=["intermediates"])[1]["intermediates"]["trunk"]["__call__"][0].points)
   sonata = Sonata(model_config.sonata)
   encode = jax.jit(jax.vmap(lambda scan: sonata.apply({"params": params["sonata"]}, scan["feat"],
                                                       scan)[0]))
@@ -76,13 +92,16 @@ def cache_tokens(cfg, model_config, count: int, split: str) -> dict[str, np.ndar
     rows.append({"sonata": tokens(encode(scan)), "input": tokens(scan["feat"]),
                  "valid": scan["token_valid"], "T": batch["T_cam0_scan"],
                  "prior": batch["T_cam0_scan_prior"],
-                 "z": jnp.sum(dist, 1) / jnp.sum(scan["valid_0"], 1)})
+                 "z": jnp.sum(dist, 1) / jnp.sum(scan["valid_0"], 1)}
+                | ({"trunk": trunk(batch)} if trained else {}))
   return {k: np.concatenate([np.asarray(r[k]) for r in rows])[:count] for k in rows[0]}
 
 
 def token_features(data: dict, name: str, octaves: int) -> np.ndarray:
   coord = data["input"][..., :3]
-  if name in ("sonata", "input"):
+  if name in ("sonata", "input", "trunk"):
+    if name not in data:
+      raise ValueError(f"features {name!r} need --checkpoint")
     return data[name]
   if name == "sonata_plus_input":
     return np.concatenate([data["sonata"], data["input"]], -1)
@@ -167,12 +186,19 @@ def fit(train: dict, held: dict, name: str) -> dict:
 
 def main(argv):
   del argv
-  cfg = _CONFIG.value
+  params = None
+  if _CHECKPOINT.value:
+    from basin import load  # benchmarks/basin.py, next to this script  # noqa: PLC0415
+    cfg, model, params, _ = load(_CHECKPOINT.value)
+    model_config = model.config
+  else:
+    cfg = _CONFIG.value
+    model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   cfg.data.sources.synthetic.size = _TRAIN.value
-  model_config = drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
   start = time.perf_counter()
-  train = cache_tokens(cfg, model_config, _TRAIN.value, "train")
-  held = cache_tokens(cfg, model_config, cfg.eval.batches * cfg.eval.batch_size, "heldout")
+  train = cache_tokens(cfg, model_config, _TRAIN.value, "train", params)
+  held = cache_tokens(cfg, model_config, cfg.eval.batches * cfg.eval.batch_size, "heldout",
+                      params)
   result = {"train_examples": _TRAIN.value, "heldout_examples": len(held["T"]),
             "steps": _STEPS.value, "batch": _BATCH.value, "blocks": _BLOCKS.value,
             "cache_seconds": round(time.perf_counter() - start, 1),
