@@ -74,11 +74,12 @@ def cache_tokens(cfg, model_config, count: int, split: str, params=None
   trained = params is not None
   if not trained:
     params = drs_vpt.init_params(model_config, jax.random.key(cfg.seed))["params"]
-  model = drs_vpt.DRSVPT(model_config)
-  trunk = jax.jit(lambda b: model.apply(
-      {"params": params}, normalize(b["images"]), b["intrinsics"], b["scan"], align=False,
-      capture_intermediates=lambda m, _: m.name == "trunk",
-      mutable=["intermediates"])[1]["intermediates"]["trunk"]["__call__"][0].points)
+  else:
+    model = drs_vpt.DRSVPT(model_config)
+    trunk = jax.jit(lambda b: model.apply(
+        {"params": params}, normalize(b["images"]), b["intrinsics"], b["scan"], align=False,
+        capture_intermediates=lambda m, _: m.name == "trunk",
+        mutable=["intermediates"])[1]["intermediates"]["trunk"]["__call__"][0].points)
   sonata = Sonata(model_config.sonata)
   encode = jax.jit(jax.vmap(lambda scan: sonata.apply({"params": params["sonata"]}, scan["feat"],
                                                       scan)[0]))

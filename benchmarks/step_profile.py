@@ -44,35 +44,34 @@ KINDS = ("custom-call", "scatter", "gather", "dot", "convolution", "sort", "redu
          "select-and-scatter")
 
 
-def _instructions(hlo: str) -> dict[str, dict]:
-  """{instruction name: {opcode, op_name, calls}} of every instruction in the module text."""
-  out = {}
-  pattern = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^=]*? ([\w\-]+)\(")
+INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^=]*? ([\w\-]+)\(")
+COMPUTATION = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$")
+
+
+def parse_module(hlo: str) -> tuple[dict[str, dict], dict[str, list[str]]]:
+  """Of a compiled module's text: {instruction name: {opcode, op_name, calls, target}} of every
+  instruction (names are unique in a module), and {computation name: its opcodes}."""
+  instructions, computations, current = {}, {}, None
   for line in hlo.splitlines():
-    m = pattern.match(line)
+    head = COMPUTATION.match(line)
+    if head:
+      current = computations.setdefault(head.group(1), [])
+      continue
+    m = INSTRUCTION.match(line)
     if not m:
       continue
-    op_name = re.search(r'op_name="([^"]*)"', line)
-    calls = re.search(r"calls=%?([\w.\-]+)", line)
-    target = re.search(r'custom_call_target="([^"]*)"', line)
-    out[m.group(1)] = {"opcode": m.group(2), "op_name": op_name.group(1) if op_name else "",
-                       "calls": calls.group(1) if calls else None,
-                       "target": target.group(1) if target else None}
-  return out
+    if current is not None:
+      current.append(m.group(2))
+    instructions[m.group(1)] = {"opcode": m.group(2),
+                                "op_name": _attribute(r'op_name="([^"]*)"', line) or "",
+                                "calls": _attribute(r"calls=%?([\w.\-]+)", line),
+                                "target": _attribute(r'custom_call_target="([^"]*)"', line)}
+  return instructions, computations
 
 
-def _computations(hlo: str) -> dict[str, list[str]]:
-  """{computation name: opcodes of its instructions}."""
-  out, current = {}, None
-  for line in hlo.splitlines():
-    head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-    if head:
-      current = out.setdefault(head.group(1), [])
-      continue
-    m = re.match(r"^\s*(?:ROOT )?%?[\w.\-]+ = [^=]*? ([\w\-]+)\(", line)
-    if m and current is not None:
-      current.append(m.group(1))
-  return out
+def _attribute(pattern: str, line: str) -> str | None:
+  found = re.search(pattern, line)
+  return found.group(1) if found else None
 
 
 def _element(name: str, stack: str) -> bool:
@@ -122,16 +121,15 @@ def main():
   batches = [jax.tree.map(jax.numpy.asarray, next(it)) for _ in range(args.steps + 1)]
   params = drs_vpt.init_params(model_config, jax.random.key(0))["params"]
   step, state = train_step(cfg, model, params)
-  compiled = step.lower(state, batches[0]).compile()
-  hlo = compiled.as_text()
-  instructions, computations = _instructions(hlo), _computations(hlo)
-  state, _ = step(state, batches[0])
+  compiled = step.lower(state, batches[0]).compile()  # run as compiled: one compile
+  instructions, computations = parse_module(compiled.as_text())
+  state, _ = compiled(state, batches[0])
   jax.block_until_ready(state)
   with tempfile.TemporaryDirectory() as trace_dir:
     start = time.perf_counter()
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
       for b in batches[1:]:
-        state, _ = step(state, b)
+        state, _ = compiled(state, b)
         jax.block_until_ready(state)
     wall = (time.perf_counter() - start) / args.steps
     events = _events(trace_dir)

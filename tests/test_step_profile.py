@@ -19,7 +19,7 @@ def test_ops_are_attributed_to_their_scope_pass_and_kind():
 
   args = (jnp.ones((100, 8)), jnp.arange(50) % 100, jnp.ones((8, 8)))
   hlo = jax.jit(jax.grad(objective)).lower(*args).compile().as_text()
-  instructions, computations = step_profile._instructions(hlo), step_profile._computations(hlo)
+  instructions, computations = step_profile.parse_module(hlo)
   seen = {step_profile.classify(info, computations) for info in instructions.values()}
   kinds = {(part, phase, kind.split(": ")[-1]) for part, phase, kind in seen}
   assert ("refine", "forward", "gather") in kinds
