@@ -54,7 +54,10 @@ def _base() -> ml_collections.ConfigDict:
                  # ends as at its last step (evaluation, checkpoint, pictures); None: no limit.
                  time_limit_s=config_dict.placeholder(float),
                  gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0,
-                                near_fraction=0.0, near_rot_deg=2.0, near_trans_m=0.1))
+                                near_fraction=0.0, near_rot_deg=2.0, near_trans_m=0.1),
+                 # After the end-to-end steps: the scan-pose head alone refitted on the trunk's
+                 # outputs for `examples` training examples (drs_vpt_jax/head_refit.py); 0: none.
+                 head_refit=dict(examples=0, steps=6000, batch=64, lr=3e-3))
   return c
 
 
@@ -167,6 +170,10 @@ def _synthetic_long(c: ml_collections.ConfigDict) -> None:
   # but left the energy flat at the truth (2.45 deg / 0.139 m drift after 10,000 steps; 1,500
   # steps of near starts took it to 1.14 deg / 0.036 m, benchmarks/RESULTS.md).
   c.train.gt_starts.near_fraction = 0.5
+  # The head trained end to end stays at 0.93x / 0.60x the prior where the same head refitted
+  # on its trunk's outputs reaches 0.45x / 0.42x (512 unseen scenes; about 15 more minutes;
+  # settings chosen on those scenes, benchmarks/RESULTS.md "Head refit").
+  c.train.head_refit.examples = 16_000
   c.eval.every = 2_000
 
 

@@ -104,6 +104,15 @@ def scene_scale(world: Array, valid: Array, scan_points: Array, scan_valid: Arra
   return jnp.maximum(total / jnp.maximum(count, 1), 1e-8)
 
 
+def pose_terms(quat: Array, t_tilde: Array, quat_gt: Array, t_gt: Array, z_pred: Array,
+               z: Array, config: LossConfig) -> tuple[Array, Array]:
+  """L_rot and L_translation of poses [B, ...]: quat [B, ..., 4] against quat_gt (either sign),
+  t_tilde [B, ..., 3] / z_pred [B] against the metric t_gt / z [B]."""
+  norm = lambda x, scale: x / scale.reshape((-1,) + (1,) * (x.ndim - 1))
+  rot = jnp.minimum(criterion(quat - quat_gt, config), criterion(quat + quat_gt, config))
+  return rot, criterion(norm(t_tilde, z_pred) - norm(t_gt, z), config)
+
+
 def geometry_losses(out, gt: GroundTruth, config: LossConfig) -> dict[str, Array]:
   """Every term but L_reproj, each [B]."""
   v, s = out.views, out.scan
@@ -112,14 +121,12 @@ def geometry_losses(out, gt: GroundTruth, config: LossConfig) -> dict[str, Array
   norm = lambda x, scale: x / scale.reshape((-1,) + (1,) * (x.ndim - 1))
   per_view = lambda err, mask: jnp.sum(masked_mean(err, mask, (2, 3)), 1)  # [B, V, H, W] -> [B]
   rays = jnp.sum(jnp.mean(criterion(v.rays - gt.rays, config), (2, 3)), 1)
-  quat = jnp.concatenate([v.quat, s.quat[:, None]], 1)
-  quat_gt = jnp.concatenate([gt.quat, gt.scan_quat[:, None]], 1)
+  cat = lambda view, scan: jnp.concatenate([view, scan[:, None]], 1)
   weight = jnp.asarray([1.0] * v.quat.shape[1] + [config.scan_pose_weight])
-  rot = jnp.minimum(criterion(quat - quat_gt, config), criterion(quat + quat_gt, config))
-  rot = jnp.sum(weight * rot, 1)
-  t = jnp.concatenate([v.t_tilde, s.t_tilde[:, None]], 1)
-  t_gt = jnp.concatenate([gt.t, gt.scan_t[:, None]], 1)
-  translation = jnp.sum(weight * criterion(norm(t, z_pred) - norm(t_gt, z), config), 1)
+  rot, translation = pose_terms(cat(v.quat, s.quat), cat(v.t_tilde, s.t_tilde),
+                                cat(gt.quat, gt.scan_quat), cat(gt.t, gt.scan_t), z_pred, z,
+                                config)
+  rot, translation = jnp.sum(weight * rot, 1), jnp.sum(weight * translation, 1)
   depth_err = criterion(f_log(norm(v.depth, z_pred)[..., None]) - f_log(norm(gt.depth, z)[..., None]),
                         config)
   lpm_err = criterion(f_log(norm(v.local_points, z_pred)) - f_log(norm(gt.local, z)), config)

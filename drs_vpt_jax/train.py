@@ -13,7 +13,10 @@ Every `log_every` steps: each loss term, grad norm, learning rate, steps/s, exam
 files and a progress line. Every `eval.every` steps and at the end: registration errors on the
 held-out sources, of the raw scan-pose head and after each pyramid level. Checkpoints (state +
 data iterator + config) every `checkpoint_every` steps; a restarted run resumes by itself.
-`train.time_limit_s` ends a run after that much training time as if at its last step.
+`train.time_limit_s` ends a run after that much training time as if at its last step. With
+`train.head_refit.examples`, the end-to-end steps are followed by a refit of the scan-pose head
+alone on the trained trunk's outputs (head_refit.py), evaluated and saved as the run's last
+step (train.steps + head_refit.steps).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import numpy as np
 import optax
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax import losses, parallel, plots, viz
+from drs_vpt_jax import head_refit, losses, parallel, plots, viz
 from drs_vpt_jax.checkpoint import Checkpointer
 from drs_vpt_jax.data import pipeline
 from drs_vpt_jax.data.sources import make_source
@@ -429,11 +432,20 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
       writer.write(done, last_eval)
       print(f"held-out registration at step {done}:\n{report(last_eval)}", flush=True)
     if done % cfg.train.checkpoint_every == 0 or done == last:
-      proxy = {"eval_loss_proxy": float(np.mean([v for k, v in last_eval.items()
-                                                 if k.endswith("trans_m_median")] or [0.0]))}
-      ckpt.save(done, state, data_iter, config_json, metrics=proxy)
+      ckpt.save(done, state, data_iter, config_json,
+                metrics={"eval_loss_proxy": _loss_proxy(last_eval)})
     if done == last:
       break
+  refit = replace_nested(head_refit.HeadRefitConfig(), cfg.train.head_refit)
+  if refit.examples and int(state["step"]) == cfg.train.steps:
+    state, last_eval = refit_stage(model, state, shardings, data_iter, mesh, refit, loss_config,
+                                   lambda p: evaluate(eval_fn, p, evals) if evals else {})
+    writer.write(int(state["step"]), last_eval)
+    ckpt.save(int(state["step"]), state, data_iter, config_json,
+              metrics={"eval_loss_proxy": _loss_proxy(last_eval)})
+  elif refit.examples and int(state["step"]) < cfg.train.steps:
+    print(f"head refit skipped: it runs after the {cfg.train.steps} end-to-end steps",
+          flush=True)
   if evals and not last_eval:  # resumed at the last step: evaluate what was restored
     last_eval = evaluate(eval_fn, state["params"], evals)
   ckpt.close()
@@ -444,6 +456,26 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
       print(f"wrote {path}", flush=True)
   untrained = json.load(open(untrained_path)) if os.path.isfile(untrained_path) else {}
   return as_untrained(untrained) | last_eval
+
+
+def _loss_proxy(results: dict[str, float]) -> float:
+  """What keeps a checkpoint among the best: the held-out median translation errors' mean."""
+  return float(np.mean([v for k, v in results.items() if k.endswith("trans_m_median")] or [0.0]))
+
+
+def refit_stage(model, state: dict, shardings: dict, data_iter, mesh,
+                config: head_refit.HeadRefitConfig, loss_config, evaluate_fn):
+  """After the end-to-end steps: `head_refit.refit` on fresh training batches; the step
+  counter moves on by the refit's steps. Returns (state, its evaluation)."""
+  print(f"refitting the scan-pose head on the trunk's outputs for {config.examples} training "
+        f"examples ({config.steps} steps of {config.batch}; head_refit.py)", flush=True)
+  batches = (parallel.global_batch(next(data_iter), mesh) for _ in itertools.count())
+  params, stats = head_refit.refit(model, state["params"], batches, config, loss_config)
+  state = jax.device_put(state | {"params": params, "step": state["step"] + config.steps},
+                         shardings)
+  print(f"head refit: loss {stats['loss_first']:.4f} -> {stats['loss_last']:.4f} (cached in "
+        f"{stats['cache_s']:.0f} s, fitted in {stats['fit_s']:.0f} s)", flush=True)
+  return state, evaluate_fn(state["params"])
 
 
 def as_untrained(results: dict[str, float]) -> dict[str, float]:

@@ -108,6 +108,18 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   assert limited.returncode == 0, out[-3000:]
   assert f"train.time_limit_s=0 reached at step {steps + 1}: stopping" in out, out[-3000:]
   assert _committed(tmp_path)[-1] == steps + 1 and max(_losses(tmp_path)) == steps + 1
+  # Rerun with those steps as the run's end and a head refit: only the scan-pose head changes,
+  # and the step counter moves on by the refit's steps.
+  refit = ["--config.train.keep=10", "--config.train.head_refit.examples=4",
+           "--config.train.head_refit.steps=3", "--config.train.head_refit.batch=2"]
+  refitted = _train(tmp_path, steps + 1, every, refit)
+  out, _ = refitted.communicate(timeout=HANG_GUARD_S)
+  assert refitted.returncode == 0 and "head refit: loss" in out, out[-3000:]
+  assert _committed(tmp_path)[-1] == steps + 4
+  before, after = _params(tmp_path, steps + 1), _params(tmp_path, steps + 4)
+  changed = {k for k in before if not all(np.array_equal(x, y) for x, y in zip(
+      jax.tree.leaves(before[k]), jax.tree.leaves(after[k])))}
+  assert changed == {"scan_pose_head"}, changed
 
 
 def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
