@@ -1,6 +1,6 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
 # make test-fast  the same without the slow tests (training subprocesses, TPU compile): the edit loop
-# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~15 min)
+# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~21 min)
 # make train-long  the same task for up to 2 hours (configs/mix.py:synthetic_long), resumable
 PYTHON ?= python3
 VENV ?= .venv
@@ -33,7 +33,7 @@ train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
 	    --workdir out/train_synthetic
 
-# About 1.5 hours on 2 CPU cores (configs/mix.py:synthetic_long); rerun in the same workdir to
+# About 1.5 hours on 2 CPU cores and a 20-minute head refit (configs/mix.py:synthetic_long); rerun in the same workdir to
 # resume. In the background: nohup make train-long > out/train_long.log 2>&1 &
 train-long: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic_long \

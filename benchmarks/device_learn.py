@@ -93,6 +93,7 @@ def learn_config(args, train_scenes: int):
   cfg.optim.update(total_steps=args.steps, warmup_steps=min(100, args.steps // 10))
   cfg.train.update(steps=args.steps, time_limit_s=60.0 * args.minutes, log_every=25,
                    checkpoint_every=args.steps)
+  cfg.train.head_refit.examples = 0  # the time-limited run ends before the refit would start
   return cfg
 
 

@@ -32,6 +32,7 @@ def overfit_config(cfg, scenes: int, steps: int, eval_perturbations: int = 8):
   cfg.eval.every = steps
   cfg.train.steps = cfg.optim.total_steps = steps
   cfg.train.checkpoint_every = steps
+  cfg.train.head_refit.examples = 0  # the end-to-end head's fit, as before the refit existed
   cfg.optim.warmup_steps = min(cfg.optim.warmup_steps, steps // 10)
   del name
   return cfg

@@ -7,7 +7,7 @@ and its 2-hour version `synthetic_long` for `make train-long`).
 
 `synthetic` is sized for a 2-core CPU (the tiny model, one 112 x 154 view, 1,500 points, scans
 in their sensor's frame and an easy perturbation: yaw within 20 degrees and 1 m on the
-camera's x-z plane, 1,500 steps in about 15 minutes) and, with no
+camera's x-z plane, 1,500 steps in about 15 minutes, then 6 minutes of head refit) and, with no
 pretrained weights here, trains the image encoder too (Sonata stays fixed and its random
 features reach the point pyramid only, not the trunk's point tokens, see below); its
 reprojection loss also counts each point's depth error (`depth_weight`, align/loss.py).
@@ -155,13 +155,17 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
   # refinement from L_reproj, half of it started near the truth (PixLoc's training starts).
   c.train.update(steps=1500, log_every=25, checkpoint_every=500, keep=2)
   c.train.gt_starts.fraction = 0.5
+  # The head alone refitted on the trained trunk's outputs (head_refit.py; about 6 minutes): on
+  # the 64 held-out scenes 0.94x / 0.82x -> 0.86x / 0.51x the prior (benchmarks/RESULTS.md).
+  c.train.head_refit.examples = 4000
 
 
 def _synthetic_long(c: ml_collections.ConfigDict) -> None:
   """`synthetic` for `make train-long` (about 1.5 hours on 2 quiet CPU cores at 1.9 steps/s,
-  measured 2026-12-24; resumable): 10,000 training scenes, each rendered once into the scene
-  cache and seen about twice with fresh perturbations, 6.7x the steps, half of the
-  ground-truth starts near the truth; evaluations every 2,000 steps."""
+  measured 2026-12-24, then about 20 minutes of head refit; resumable): 10,000 training
+  scenes, each rendered once into the scene cache and seen about twice with fresh
+  perturbations, 6.7x the steps, half of the ground-truth starts near the truth; evaluations
+  every 2,000 steps; then the scan-pose head refitted on the trunk's outputs."""
   _synthetic(c)
   c.data.sources.synthetic.size = 10_000
   c.optim.update(total_steps=10_000, warmup_steps=300)
@@ -171,7 +175,7 @@ def _synthetic_long(c: ml_collections.ConfigDict) -> None:
   # steps of near starts took it to 1.14 deg / 0.036 m, benchmarks/RESULTS.md).
   c.train.gt_starts.near_fraction = 0.5
   # The head trained end to end stays at 0.93x / 0.60x the prior where the same head refitted
-  # on its trunk's outputs reaches 0.45x / 0.42x (512 unseen scenes; about 15 more minutes;
+  # on its trunk's outputs reaches 0.45x / 0.42x (512 unseen scenes; about 20 more minutes;
   # settings chosen on those scenes, benchmarks/RESULTS.md "Head refit").
   c.train.head_refit.examples = 16_000
   c.eval.every = 2_000

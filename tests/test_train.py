@@ -16,11 +16,12 @@ import numpy as np
 from conftest import CHEAP_CODEGEN, HANG_GUARD_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# A small synthetic run: one 56 x 70 view, 300 points, no evaluation, no FLOP count.
+# A small synthetic run: one 56 x 70 view, 300 points, no evaluation, no FLOP count, no head
+# refit.
 SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
          "--config.data.pipeline.image_hw=(56, 70)", "--config.data.pipeline.point_budget=300",
          "--config.eval.batches=0", "--config.train.log_every=1",
-         "--config.train.count_flops=False"]
+         "--config.train.count_flops=False", "--config.train.head_refit.examples=0"]
 
 
 def _env(**extra):
@@ -70,8 +71,9 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   """A run SIGKILLed mid-training resumes from its latest committed checkpoint and retraces the
   uninterrupted run bit for bit. The reference is the victim's own trajectory before the kill:
   its later checkpoints are set aside, so that the resumed run starts from the first one and
-  recomputes them. Two training processes; the victim's console is checked as a user reads it.
-  A third continues the run under `train.time_limit_s`."""
+  recomputes them, then refits the scan-pose head (train.head_refit). Two training processes;
+  the victim's console is checked as a user reads it. A third continues the run under
+  `train.time_limit_s`."""
   steps, every, kill_at = 8, 2, 4
   victim = _train(tmp_path, steps, every, ["--config.train.keep=10"])
   printed = []
@@ -89,10 +91,15 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   victim_losses = _losses(tmp_path)
   for step in later:
     shutil.move(tmp_path / "checkpoints" / str(step), tmp_path / f"reference_{step}")
-  resumed = _train(tmp_path, steps, every, ["--config.train.keep=10"])
+  # The resumed run ends with a head refit: only the scan-pose head changes, and the step
+  # counter moves on by the refit's steps.
+  refit = ["--config.train.head_refit.examples=4", "--config.train.head_refit.steps=3",
+           "--config.train.head_refit.batch=2"]
+  resumed = _train(tmp_path, steps, every, ["--config.train.keep=10", *refit])
   out, _ = resumed.communicate(timeout=HANG_GUARD_S)
   assert resumed.returncode == 0, out[-3000:]
-  assert f"resumed from step {first}" in out and steps in _committed(tmp_path)
+  assert f"resumed from step {first}" in out and "head refit: loss" in out, out[-3000:]
+  assert steps in _committed(tmp_path) and _committed(tmp_path)[-1] == steps + 3
   import jax
   for step, want in reference.items():
     for x, y in zip(jax.tree.leaves(_params(tmp_path, step)), jax.tree.leaves(want)):
@@ -100,26 +107,18 @@ def test_killed_run_resumes_and_retraces_the_uninterrupted_run(tmp_path):
   resumed_losses = _losses(tmp_path, after=len(victim_losses))
   retraced = range(first + 1, max(victim_losses) + 1)
   assert all(resumed_losses[s] == victim_losses[s] for s in retraced)  # the same batches
-  # Rerun for more steps with a time limit of 0: one step, then it ends as if at its last
-  # (logged and saved), and exits 0.
-  limited = _train(tmp_path, steps + 4, every, ["--config.train.keep=10",
-                                                 "--config.train.time_limit_s=0"])
-  out, _ = limited.communicate(timeout=HANG_GUARD_S)
-  assert limited.returncode == 0, out[-3000:]
-  assert f"train.time_limit_s=0 reached at step {steps + 1}: stopping" in out, out[-3000:]
-  assert _committed(tmp_path)[-1] == steps + 1 and max(_losses(tmp_path)) == steps + 1
-  # Rerun with those steps as the run's end and a head refit: only the scan-pose head changes,
-  # and the step counter moves on by the refit's steps.
-  refit = ["--config.train.keep=10", "--config.train.head_refit.examples=4",
-           "--config.train.head_refit.steps=3", "--config.train.head_refit.batch=2"]
-  refitted = _train(tmp_path, steps + 1, every, refit)
-  out, _ = refitted.communicate(timeout=HANG_GUARD_S)
-  assert refitted.returncode == 0 and "head refit: loss" in out, out[-3000:]
-  assert _committed(tmp_path)[-1] == steps + 4
-  before, after = _params(tmp_path, steps + 1), _params(tmp_path, steps + 4)
+  before, after = _params(tmp_path, steps), _params(tmp_path, steps + 3)
   changed = {k for k in before if not all(np.array_equal(x, y) for x, y in zip(
       jax.tree.leaves(before[k]), jax.tree.leaves(after[k])))}
   assert changed == {"scan_pose_head"}, changed
+  # Rerun for more steps with a time limit of 0: one step, then it ends as if at its last
+  # (logged and saved), and exits 0.
+  limited = _train(tmp_path, steps + 6, every, ["--config.train.keep=10",
+                                                 "--config.train.time_limit_s=0"])
+  out, _ = limited.communicate(timeout=HANG_GUARD_S)
+  assert limited.returncode == 0, out[-3000:]
+  assert f"train.time_limit_s=0 reached at step {steps + 4}: stopping" in out, out[-3000:]
+  assert _committed(tmp_path)[-1] == steps + 4 and max(_losses(tmp_path)) == steps + 4
 
 
 def test_corrupt_newest_checkpoint_is_skipped_and_set_aside(tmp_path, capsys):
