@@ -7,7 +7,10 @@ Trains the config on its first `scenes` training scenes, with a fresh perturbati
 then scores the scan-pose head (and each refinement level) on new perturbations of the same
 scenes against the prior, the unperturbed extrinsic a model that learnt nothing would answer.
 A network that can register memorises this; the target is a head median of at most `target`
-x the prior's, in rotation and in translation. Prints JSON; exits 1 when the target is missed.
+x the prior's, in rotation and in translation. The config's head refit runs as in training
+(`train.head_refit`: its examples are fresh perturbations of the same scenes; the head before
+it is the evaluation at `steps` in metrics.jsonl; --config.train.head_refit.examples=0 leaves
+it out). Prints JSON; exits 1 when the target is missed.
 """
 
 from __future__ import annotations
@@ -32,7 +35,6 @@ def overfit_config(cfg, scenes: int, steps: int, eval_perturbations: int = 8):
   cfg.eval.every = steps
   cfg.train.steps = cfg.optim.total_steps = steps
   cfg.train.checkpoint_every = steps
-  cfg.train.head_refit.examples = 0  # the end-to-end head's fit, as before the refit existed
   cfg.optim.warmup_steps = min(cfg.optim.warmup_steps, steps // 10)
   del name
   return cfg

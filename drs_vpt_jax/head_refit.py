@@ -1,10 +1,9 @@
 """The scan-pose head refitted on the trained trunk's outputs (a stage after training).
 
 Trained end to end, the scan-pose head of the synthetic runs stays far above what the trunk's
-outputs allow: on `make train-long`'s trunk, a fresh head fitted on 8,000 cached examples
-reaches 0.53x / 0.50x the prior (held-out medians) where the run's own head, one batch of 2 per
-step, reaches 0.91x / 0.65x (benchmarks/RESULTS.md, "Does the trained trunk carry the
-perturbation its head misses?"). This stage gives the head that fit: it caches, for
+outputs allow: on `make train-long`'s trunk the run's own head, one batch of 2 per step, is at
+0.91x / 0.65x the prior (held-out medians), and the same head refitted here at 0.58x / 0.51x
+(0.48x / 0.43x on 512 other unseen scenes; benchmarks/RESULTS.md, "Head refit"). It caches, for
 `examples` fresh training examples, the trunk's point outputs (what `scan_pose_head` reads) with
 the pose's ground truth and both scene scales of the loss (z of the truth, z~ of the
 predictions), then trains only `scan_pose_head`, from its trained weights, with the model's
