@@ -53,7 +53,9 @@ def summary(results: dict[str, float], target: float) -> dict:
 def main(argv):
   del argv
   from drs_vpt_jax import parallel, train  # noqa: PLC0415
+  from drs_vpt_jax.utils import cli  # noqa: PLC0415
 
+  cli.quiet_logs()  # no Orbax INFO lines (as train.py)
   parallel.initialize()
   cfg = overfit_config(FLAGS.config, FLAGS.scenes, FLAGS.steps)
   result = summary(train.train(cfg, FLAGS.workdir), FLAGS.target) | {
