@@ -1,6 +1,6 @@
 # make test   creates .venv, installs the package with its test and torch extras, runs pytest
 # make test-fast  the same without the slow tests (training subprocesses, TPU compile): the edit loop
-# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~21 min)
+# make train  trains DRS-VPT on the embedded synthetic scenes (configs/mix.py:synthetic, ~20 min)
 # make train-long  the same task for up to 2 hours (configs/mix.py:synthetic_long), resumable
 PYTHON ?= python3
 VENV ?= .venv
