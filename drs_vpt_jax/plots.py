@@ -39,10 +39,20 @@ def _series(records: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
   return tuple(np.array(x) for x in zip(*pts)) if pts else (np.array([]), np.array([]))
 
 
+def eval_series(records: list[dict], key: str) -> tuple[tuple[np.ndarray, np.ndarray],
+                                                       tuple[np.ndarray, np.ndarray]]:
+  """(steps, values) of evaluation `key` over the end-to-end steps, and those of the
+  evaluations after a head refit (records with `head_refit_steps`), placed at the end-to-end
+  step the refit followed (its own steps would stretch the axis)."""
+  refit = [dict(r, step=r["step"] - r["head_refit_steps"]) for r in records
+           if "head_refit_steps" in r]
+  return _series([r for r in records if "head_refit_steps" not in r], key), _series(refit, key)
+
+
 def training_curves(metrics_path: str, out_path: str) -> str:
   """curves.png of a run's metrics.jsonl: loss terms (log scale), then per held-out source the
   median rotation and translation error of every pose (log scale, the prior dashed: the
-  no-learning reference)."""
+  no-learning reference; stars: after the head refit)."""
   plt = _pyplot()
   records = read_metrics(metrics_path)
   eval_keys = sorted({k for r in records for k in r if k.startswith("eval/") and
@@ -62,8 +72,12 @@ def training_curves(metrics_path: str, out_path: str) -> str:
       ax = axes[0, 1 + 2 * k + j]
       for key in (x for x in eval_keys if x.split("/")[1] == source and metric in x):
         pose = key.split("/")[2]
-        steps, values = _series(records, key)
-        ax.plot(steps, values, "--s" if pose == "prior" else "-o", ms=3, label=pose)
+        (steps, values), (refit_steps, refit_values) = eval_series(records, key)
+        line, = ax.plot(steps, values, "--s" if pose == "prior" else "-o", ms=3, label=pose)
+        if len(refit_steps) and pose != "prior":
+          ax.plot(refit_steps, refit_values, "*", ms=10, color=line.get_color())
+      if any("head_refit_steps" in r for r in records):
+        ax.plot([], [], "*", ms=10, color="k", label="after the head refit")
       # Log axis: the untrained model's 150 deg would flatten the 1-12 deg that matter.
       ax.set(xlabel="step", ylabel=unit, yscale="log",
              title=f"{source}: median {metric.split('_')[0]} error")

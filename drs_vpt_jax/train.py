@@ -440,7 +440,7 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
   if refit.examples and int(state["step"]) == cfg.train.steps:
     state, last_eval = refit_stage(model, state, shardings, data_iter, mesh, refit, loss_config,
                                    lambda p: evaluate(eval_fn, p, evals) if evals else {})
-    writer.write(int(state["step"]), last_eval)
+    writer.write(int(state["step"]), last_eval | {"head_refit_steps": float(refit.steps)})
     ckpt.save(int(state["step"]), state, data_iter, config_json,
               metrics={"eval_loss_proxy": _loss_proxy(last_eval)})
   elif refit.examples and int(state["step"]) < cfg.train.steps:

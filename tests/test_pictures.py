@@ -7,13 +7,19 @@ from PIL import Image
 
 
 def test_write_pictures_draws_curves_and_one_row_per_scene(tmp_path):
-  from drs_vpt_jax import train
+  from drs_vpt_jax import plots, train
   with open(tmp_path / "metrics.jsonl", "w") as f:
     for step in (0, 25, 50):
       f.write(json.dumps({"step": step, "loss": 10.0 / (step + 1), "rot": 1.0, "reproj": 2.0}) + "\n")
       f.write(json.dumps({"step": step, "eval/heldout/head/rot_deg_median": 20.0 - step / 5,
                           "eval/heldout/prior/rot_deg_median": 10.0,
                           "eval/heldout/head/trans_m_median": 1.0}) + "\n")
+    f.write(json.dumps({"step": 250, "head_refit_steps": 200.0,
+                        "eval/heldout/head/rot_deg_median": 5.0}) + "\n")
+  records = plots.read_metrics(str(tmp_path / "metrics.jsonl"))
+  (steps, values), (refit_steps, refit_values) = plots.eval_series(
+      records, "eval/heldout/head/rot_deg_median")
+  assert list(steps) == [0, 25, 50] and list(refit_steps) == [50] and list(refit_values) == [5.0]
   rng = np.random.default_rng(0)
   K = np.array([[40.0, 0, 21], [0, 40.0, 14], [0, 0, 1]], np.float32)
   batch = {"images": rng.integers(0, 255, (3, 1, 28, 42, 3)).astype(np.uint8),
