@@ -45,12 +45,12 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from drs_vpt_jax import geometry as geo
-from drs_vpt_jax import losses
+from drs_vpt_jax import head_refit, losses
 from drs_vpt_jax import train as training
 from drs_vpt_jax.models import drs_vpt
 from drs_vpt_jax.models.heads.pose import PoseHead
 from drs_vpt_jax.models.ptv3 import Sonata
-from drs_vpt_jax.models.vit import Block, ViTConfig, layer_norm, normalize
+from drs_vpt_jax.models.vit import Block, ViTConfig, layer_norm
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/mix.py:synthetic")
 _TRAIN = flags.DEFINE_integer("train", 2000, "training examples to cache (one per scene)")
@@ -76,10 +76,7 @@ def cache_tokens(cfg, model_config, count: int, split: str, params=None
     params = drs_vpt.init_params(model_config, jax.random.key(cfg.seed))["params"]
   else:
     model = drs_vpt.DRSVPT(model_config)
-    trunk = jax.jit(lambda b: model.apply(
-        {"params": params}, normalize(b["images"]), b["intrinsics"], b["scan"], align=False,
-        capture_intermediates=lambda m, _: m.name == "trunk",
-        mutable=["intermediates"])[1]["intermediates"]["trunk"]["__call__"][0].points)
+    trunk = jax.jit(lambda b: head_refit.trunk_outputs(model, params, b)["points"])
   sonata = Sonata(model_config.sonata)
   encode = jax.jit(jax.vmap(lambda scan: sonata.apply({"params": params["sonata"]}, scan["feat"],
                                                       scan)[0]))

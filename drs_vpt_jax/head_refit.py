@@ -110,9 +110,8 @@ def refit(model: drs_vpt.DRSVPT, params: Any, batches: Iterator[dict],
   outputs = jax.jit(lambda p, b: trunk_outputs(model, p, b))
   data = cache(outputs, params, batches, config.examples)
   cached = time.perf_counter()
-  host = jax.tree.map(np.asarray, jax.device_get(params[HEAD]))
   head = PoseHead(model.config.pose_width)
-  head_params, stats = fit(head, host, data, config, loss_config)
+  head_params, stats = fit(head, jax.device_get(params[HEAD]), data, config, loss_config)
   fitted = jax.tree.map(lambda new, old: jax.device_put(new.astype(old.dtype), old.sharding),
                         head_params, params[HEAD])
   stats |= {"cache_s": cached - start, "fit_s": time.perf_counter() - cached}

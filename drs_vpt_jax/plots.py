@@ -58,6 +58,7 @@ def training_curves(metrics_path: str, out_path: str) -> str:
   eval_keys = sorted({k for r in records for k in r if k.startswith("eval/") and
                       k.endswith(("rot_deg_median", "trans_m_median"))})
   sources = sorted({k.split("/")[1] for k in eval_keys})
+  refitted = any("head_refit_steps" in r for r in records)
   fig, axes = plt.subplots(1, 1 + 2 * len(sources), figsize=(5 * (1 + 2 * len(sources)), 4),
                            squeeze=False)
   ax = axes[0, 0]
@@ -76,7 +77,7 @@ def training_curves(metrics_path: str, out_path: str) -> str:
         line, = ax.plot(steps, values, "--s" if pose == "prior" else "-o", ms=3, label=pose)
         if len(refit_steps) and pose != "prior":
           ax.plot(refit_steps, refit_values, "*", ms=10, color=line.get_color())
-      if any("head_refit_steps" in r for r in records):
+      if refitted:
         ax.plot([], [], "*", ms=10, color="k", label="after the head refit")
       # Log axis: the untrained model's 150 deg would flatten the 1-12 deg that matter.
       ax.set(xlabel="step", ylabel=unit, yscale="log",
