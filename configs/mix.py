@@ -54,7 +54,9 @@ def _base() -> ml_collections.ConfigDict:
                  # ends as at its last step (evaluation, checkpoint, pictures); None: no limit.
                  time_limit_s=config_dict.placeholder(float),
                  gt_starts=dict(fraction=0.0, max_rot_deg=15.0, max_trans_m=1.0,
-                                near_fraction=0.0, near_rot_deg=2.0, near_trans_m=0.1),
+                                near_fraction=0.0, near_rot_deg=2.0, near_trans_m=0.1,
+                                # From this step on every start in the near range; None: never.
+                                near_from_step=config_dict.placeholder(int)),
                  # After the end-to-end steps: the scan-pose head alone refitted on the trunk's
                  # outputs for `examples` training examples (drs_vpt_jax/head_refit.py); 0: none.
                  head_refit=dict(examples=0, steps=6000, batch=64, lr=3e-3))
@@ -161,19 +163,22 @@ def _synthetic(c: ml_collections.ConfigDict) -> None:
 
 
 def _synthetic_long(c: ml_collections.ConfigDict) -> None:
-  """`synthetic` for `make train-long` (about 1.5 hours on 2 quiet CPU cores at 1.9 steps/s,
+  """`synthetic` for `make train-long` (about 1 h 40 min on 2 quiet CPU cores at 1.9 steps/s,
   measured 2026-12-24, then about 20 minutes of head refit; resumable): 10,000 training
   scenes, each rendered once into the scene cache and seen about twice with fresh
-  perturbations, 6.7x the steps, half of the ground-truth starts near the truth; evaluations
-  every 2,000 steps; then the scan-pose head refitted on the trunk's outputs."""
+  perturbations, 6.7x the steps, half of the ground-truth starts near the truth, then 1,500
+  steps at the schedule's last learning rate with every ground-truth start near it;
+  evaluations every 2,000 steps; then the scan-pose head refitted on the trunk's outputs."""
   _synthetic(c)
   c.data.sources.synthetic.size = 10_000
   c.optim.update(total_steps=10_000, warmup_steps=300)
-  c.train.update(steps=10_000, checkpoint_every=500, keep=2)
+  c.train.update(steps=11_500, checkpoint_every=500, keep=2)
   # Half of the ground-truth starts within 2 deg / 0.1 m: the wide ones alone trained the basin
   # but left the energy flat at the truth (2.45 deg / 0.139 m drift after 10,000 steps; 1,500
-  # steps of near starts took it to 1.14 deg / 0.036 m, benchmarks/RESULTS.md).
+  # steps of near starts took it to 1.14 deg / 0.036 m, benchmarks/RESULTS.md); the mixture
+  # alone still left 1.66 deg at step 10,000, so the last 1,500 steps start all of them near.
   c.train.gt_starts.near_fraction = 0.5
+  c.train.gt_starts.near_from_step = 10_000
   # The head trained end to end stays at 0.93x / 0.60x the prior where the same head refitted
   # on its trunk's outputs reaches 0.45x / 0.42x (512 unseen scenes; about 20 more minutes;
   # settings chosen on those scenes, benchmarks/RESULTS.md "Head refit").

@@ -241,6 +241,11 @@ def parser() -> argparse.ArgumentParser:
                  "rules were tuned, 0 of 35 accepted single-frame results were worse than "
                  "their start, 33-100 %% refused; on rendered streets never tuned on, 15 of 55 "
                  "were worse; benchmarks/RESULTS.md, 'Classical mode on rendered streets')")
+  p.add_argument("--start-translation-error", type=float, default=0.2, metavar="M",
+                 help="classical mode: how far the start's translation may be off, metres "
+                 "(0.2). Where the translation stays at the start, a result is refused if an "
+                 "offset this large could turn its rotation by more than 1 deg at the edges' "
+                 "median depth (atan(M / depth): edges nearer than 11 m at 0.2)")
   p.add_argument("--mode", choices=("learned", "classical"), default="learned")
   p.add_argument("--checkpoint", help="training workdir (learned mode)")
   p.add_argument("--params", help="converted weights folder (learned mode)")
@@ -255,7 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     writable_folder(args.out)  # before any work
     if args.mode == "classical":
       from drs_vpt_jax.calib import run  # noqa: PLC0415
-      rules = run.CheckConfig(min_frames=args.min_frames)  # checked before any work
+      rules = run.CheckConfig(min_frames=args.min_frames,  # checked before any work
+                              held_translation_m=args.start_translation_error)
       frames, refs = classical_frames(args)
       per_frame, shown = run.run(frames, rules)
       result, T_ref = per_frame[shown], refs[shown]

@@ -100,8 +100,8 @@ def _directions(key: jax.Array, n: int, dtype) -> jax.Array:
 
 
 def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_rot_deg: float,
-                        max_trans_m: float, near_fraction: float = 0.0, near_rot_deg: float = 2.0,
-                        near_trans_m: float = 0.1) -> tuple[jax.Array, jax.Array]:
+                        max_trans_m: float, near_fraction: float | jax.Array = 0.0,
+                        near_rot_deg: float = 2.0, near_trans_m: float = 0.1) -> tuple[jax.Array, jax.Array]:
   """Refinement starts near the truth (PixLoc's training starts) for a `fraction` of the batch.
 
   T_gt [B, 4, 4] moved on the left (camera frame) by a rotation about a uniform axis by
@@ -121,17 +121,29 @@ def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_ro
   return geo.matmul(delta, T_gt), jax.random.bernoulli(k_use, fraction, (b,))
 
 
+def refinement_starts(key: jax.Array, T_gt: jax.Array, step: jax.Array,
+                      gt_starts: dict | None) -> dict[str, jax.Array]:
+  """The model's `T_start` / `use_start` keywords for a batch at `step`: `gt_starts` holds
+  `ground_truth_starts`' keywords and `near_from_step` (from that step on, every start in the
+  near range: precision at the truth after the basin is learnt); {} when its fraction is 0."""
+  kwargs = dict(gt_starts or {})
+  near_from = kwargs.pop("near_from_step", None)
+  if kwargs.get("fraction", 0) <= 0:
+    return {}
+  if near_from is not None:
+    kwargs["near_fraction"] = jnp.where(step >= near_from, 1.0, kwargs.get("near_fraction", 0.0))
+  T_start, use = ground_truth_starts(key, T_gt, **kwargs)
+  return {"T_start": T_start, "use_start": use}
+
+
 def make_train_step(model, tx: PackedTransformation, schedule, loss_config, gt_starts=None):
-  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (the keyword
-  arguments of `ground_truth_starts`) starts that fraction of the refinements near the ground
+  """The jitted step's body (tx from `optim.make_optimizer`); gt_starts (`config.train.
+  gt_starts`, see `refinement_starts`) starts that fraction of the refinements near the ground
   truth instead of at the head's pose."""
   def step(state, batch):
     rng, dropout = jax.random.split(jax.random.wrap_key_data(state["rng"]))
-    starts = {}
-    if gt_starts is not None and gt_starts["fraction"] > 0:
-      T_start, use = ground_truth_starts(jax.random.fold_in(dropout, 1), batch["T_cam0_scan"],
-                                         **gt_starts)
-      starts = {"T_start": T_start, "use_start": use}
+    starts = refinement_starts(jax.random.fold_in(dropout, 1), batch["T_cam0_scan"],
+                               state["step"], gt_starts)
 
     def loss_fn(params):
       out = model.apply({"params": params}, normalize(batch["images"]), batch["intrinsics"],

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drs_vpt_jax import geometry as geo, viz
-from drs_vpt_jax.calib import image_edges, scan_edges, solve, starts
+from drs_vpt_jax.calib import check, image_edges, scan_edges, solve, starts
 from drs_vpt_jax.calib.config import FREE, ClassicalConfig
 from drs_vpt_jax.data.readers import kitti
 from conftest import realdata, require_realdata  # noqa: E402
@@ -194,11 +194,22 @@ def _rendered_scene():
 
 
 def test_rendered_scene_refinement_recovers_rotation():
+  """And the self-check's held-translation rule: with the edges about 9 m away, a start
+  translation 0.2 m off could turn the rotation by 1.2 deg, one 5 cm off by 0.3."""
   image, K, points, T_true = _rendered_scene()
   rng = np.random.default_rng(0)
+  held_refusals = 0
   for _ in range(2):
     T_init = starts.perturbation(rng, (1.5, 2.0), (0.05, 0.1)) @ T_true
     result = _calibrate(image, K, points, T_init)
+    frames = [solve.Frame(image, K, points, T_init)]
+    loose, sure = (check.check(result, frames, check.CheckConfig(min_frames=1,
+                                                                 held_translation_m=held))
+                   for held in (0.2, 0.05))
+    assert loose.status == "rejected", loose.reason
+    if sure.status != "rejected":
+      assert "translation is held" in loose.reason and "9." in loose.reason, loose.reason
+      held_refusals += 1
     assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
     (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan[0], T_true)
     # Measured 1.80 -> 0.42 and 1.86 -> 0.36 deg on an Intel VM, 1.80 -> 0.59 and 1.86 -> 0.48
@@ -207,6 +218,7 @@ def test_rendered_scene_refinement_recovers_rotation():
     # 6.6 (6.8) and 5.6 -> 4.8 (4.4) cm.
     assert r1 < 0.4 * r0, (r0, r1)
     assert t1 < t0 + 0.02, (t0, t1)
+  assert held_refusals >= 1  # measured: the second start (its cost 0.306 -> 0.259 at 5 cm)
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -280,6 +280,8 @@ def test_classical_calibrates_the_frames_of_a_rig_together(tmp_path):
     (["--source", "kitti_object", "--root", MORE, "--frames", "a:b"], "--frames: expected"),
     (["--scan", FRAME["scan"], "--image", FRAME["image"], "--min-frames", "0"],
      "--min-frames) must be at least 1, got 0"),
+    (["--scan", FRAME["scan"], "--image", FRAME["image"], "--start-translation-error", "nan"],
+     "--start-translation-error) must be a distance >= 0 in metres, got nan"),
 ])
 def test_classical_frames_that_do_not_fit_exit_2(tmp_path, capsys, argv, message):
   argv = ["--mode", "classical", "--calib", FRAME["calib"], "--out", str(tmp_path / "out"), *argv]

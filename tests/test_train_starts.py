@@ -33,3 +33,18 @@ def test_near_share_stays_within_the_near_range():
   # Near starts all qualify; a wide one lands in both near bounds with p = 2/15 * 0.1.
   assert 0.48 < near.mean() < 0.54
   assert rot.max() <= 15.0 + 1e-3 and trans.max() <= 1.0 + 1e-5 and bool(jnp.all(use))
+
+
+def test_near_from_step_puts_every_start_near_from_that_step():
+  T_gt = jnp.broadcast_to(jnp.eye(4), (2000, 4, 4))
+  gt_starts = dict(fraction=1.0, max_rot_deg=15.0, max_trans_m=1.0, near_fraction=0.0,
+                   near_from_step=100)
+  rot = lambda s: np.rad2deg(np.asarray(geo.rotation_angle(geo.rotation(s["T_start"]))))
+  before = train.refinement_starts(jax.random.key(3), T_gt, jnp.asarray(99), gt_starts)
+  after = train.refinement_starts(jax.random.key(3), T_gt, jnp.asarray(100), gt_starts)
+  assert np.median(rot(before)) > 5.0  # the wide range, U(0, 15 deg)
+  assert rot(after).max() <= 2.0 + 1e-3  # the near range's default, 2 deg
+  trans = np.linalg.norm(np.asarray(geo.translation(after["T_start"])), axis=-1)
+  assert trans.max() <= 0.1 + 1e-5
+  assert train.refinement_starts(jax.random.key(3), T_gt, jnp.asarray(0),
+                                 dict(gt_starts, fraction=0.0)) == {}

@@ -41,6 +41,10 @@ better than its start:
     frames (halves of 4); their translations are not compared: halves of 6-7 rendered frames
     find minima of their own 0.1-0.17 m off where the joint 13 are within 1 cm (their own
     cost below the truth's);
+  - where the translation stays at the start across the optical axis, the rotation the edges
+    prefer absorbs the start's translation error: an offset of `held_translation_m` at the
+    edges' median depth d turns it by up to atan(held / d); above `max_held_bias_deg` the
+    result is refused (near walls: the edges cannot tell the rotation from the offset);
   - at least `min_frames` frames (3): one frame's cost and votes do not tell a better pose from
     a worse one often enough (see CheckConfig).
 """
@@ -100,11 +104,22 @@ class CheckConfig:
   # metres, and kept at the start otherwise (issue 39: translation where the frames pin it).
   min_translation_frames: int = 3
   max_translation_sigma: float = 0.02
+  # A translation held at the start across the optical axis (t_x or t_y kept) that is
+  # held_translation_m off (the top of the 10-20 cm starts this tool is documented for) turns
+  # the best-fitting rotation by up to atan(held / d) at the edges' median depth d; above
+  # max_held_bias_deg the edges cannot tell the rotation from the held offset: refused. (Both
+  # set a priori, not tuned: rendered streets with walls 2-8 m away accepted 24-31 % of their
+  # single-frame results worse than the start, benchmarks/RESULTS.md.)
+  held_translation_m: float = 0.2
+  max_held_bias_deg: float = 1.0
 
   def __post_init__(self):
     if self.min_frames < 1:
       raise ValueError(f"min_frames (register --min-frames) must be at least 1, got "
                        f"{self.min_frames}")
+    if not self.held_translation_m >= 0:
+      raise ValueError(f"held_translation_m (register --start-translation-error) must be a "
+                       f"distance >= 0 in metres, got {self.held_translation_m}")
 
 
 class Verdict(NamedTuple):
@@ -242,6 +257,12 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if subsets and subsets["rot_deg"] > rules.max_subset_deg:
     return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                 f"{subsets['trans_m']:.3f} m")
+  bias = np.degrees(np.arctan2(rules.held_translation_m, depth))
+  if (kept[0] or kept[1]) and bias > rules.max_held_bias_deg:
+    return keep(f"the translation is held at the start, and with the edges at a median depth of "
+                f"{depth:.1f} m a start {rules.held_translation_m:g} m off across the optical "
+                f"axis would turn the best rotation by up to {bias:.1f} deg: calibrate frames "
+                f"with farther edges, or enough frames that the translation is refined")
   if len(views) < rules.min_frames:
     repeats = f" ({len(frame_costs) - len(views)} repeat another's view)" if (
         len(views) < len(frame_costs)) else ""
