@@ -33,8 +33,8 @@ train: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic \
 	    --workdir out/train_synthetic
 
-# About 1.5 hours on 2 CPU cores and a 20-minute head refit (configs/mix.py:synthetic_long); rerun in the same workdir to
-# resume. In the background: nohup make train-long > out/train_long.log 2>&1 &
+# About 1 h 40 min on 2 CPU cores (the last 1,500 steps with near starts) and a 20-minute head
+# refit (configs/mix.py:synthetic_long); rerun in the same workdir to resume. In the background: nohup make train-long > out/train_long.log 2>&1 &
 train-long: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m drs_vpt_jax.train --config configs/mix.py:synthetic_long \
 	    --workdir out/train_long
