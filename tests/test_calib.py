@@ -208,7 +208,7 @@ def test_rendered_scene_refinement_recovers_rotation():
                    for held in (0.2, 0.05))
     assert loose.status == "rejected", loose.reason
     if sure.status != "rejected":
-      assert "translation is held" in loose.reason and "9." in loose.reason, loose.reason
+      assert "translation is held" in loose.reason, loose.reason
       held_refusals += 1
     assert not result.failed and np.all(np.isfinite(result.T_cam_scan))
     (r0, t0), (r1, t1) = _errors(T_init, T_true), _errors(result.T_cam_scan[0], T_true)

@@ -48,3 +48,14 @@ def test_near_from_step_puts_every_start_near_from_that_step():
   assert trans.max() <= 0.1 + 1e-5
   assert train.refinement_starts(jax.random.key(3), T_gt, jnp.asarray(0),
                                  dict(gt_starts, fraction=0.0)) == {}
+
+
+def test_without_near_from_step_the_starts_are_ground_truth_starts_draws():
+  T_gt = jnp.broadcast_to(jnp.eye(4), (64, 4, 4))
+  kwargs = dict(fraction=0.5, max_rot_deg=15.0, max_trans_m=1.0, near_fraction=0.5,
+                near_rot_deg=2.0, near_trans_m=0.1)
+  T, use = train.ground_truth_starts(jax.random.key(4), T_gt, **kwargs)
+  starts = train.refinement_starts(jax.random.key(4), T_gt, jnp.asarray(10**6),
+                                   kwargs | {"near_from_step": None})
+  np.testing.assert_array_equal(starts["T_start"], T)
+  np.testing.assert_array_equal(starts["use_start"], use)

@@ -117,6 +117,9 @@ class CheckConfig:
     if self.min_frames < 1:
       raise ValueError(f"min_frames (register --min-frames) must be at least 1, got "
                        f"{self.min_frames}")
+    if not self.max_held_bias_deg >= 0:
+      raise ValueError(f"max_held_bias_deg must be an angle >= 0 in degrees, got "
+                       f"{self.max_held_bias_deg}")
     if not self.held_translation_m >= 0:
       raise ValueError(f"held_translation_m (register --start-translation-error) must be a "
                        f"distance >= 0 in metres, got {self.held_translation_m}")
@@ -257,12 +260,6 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if subsets and subsets["rot_deg"] > rules.max_subset_deg:
     return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                 f"{subsets['trans_m']:.3f} m")
-  bias = np.degrees(np.arctan2(rules.held_translation_m, depth))
-  if (kept[0] or kept[1]) and bias > rules.max_held_bias_deg:
-    return keep(f"the translation is held at the start, and with the edges at a median depth of "
-                f"{depth:.1f} m a start {rules.held_translation_m:g} m off across the optical "
-                f"axis would turn the best rotation by up to {bias:.1f} deg: calibrate frames "
-                f"with farther edges, or enough frames that the translation is refined")
   if len(views) < rules.min_frames:
     repeats = f" ({len(frame_costs) - len(views)} repeat another's view)" if (
         len(views) < len(frame_costs)) else ""
@@ -270,6 +267,12 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
                 f"{c0:.4f} -> "
                 f"{c1:.4f}; T_levels holds it): calibrate {rules.min_frames} or more frames of "
                 f"the rig together, or lower min_frames (register --min-frames)")
+  bias = np.degrees(np.arctan2(rules.held_translation_m, depth))
+  if (kept[0] or kept[1]) and bias > rules.max_held_bias_deg:
+    return keep(f"the translation is held at the start, and with the edges at a median depth of "
+                f"{depth:.1f} m a start {rules.held_translation_m:g} m off across the optical "
+                f"axis would turn the best rotation by up to {bias:.1f} deg: calibrate frames "
+                f"with farther edges, or enough frames that the translation is refined")
   caveat = ("; one frame is weak evidence: calibrate several frames of the rig together"
             if len(frame_costs) == 1 else "")
   if weak:
