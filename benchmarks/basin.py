@@ -137,11 +137,12 @@ def main():
     return {"rot_deg_median": float(np.median(e[:, 0])), "trans_m_median": float(np.median(e[:, 1])),
             "rot_deg_max": float(e[:, 0].max()), "trans_m_max": float(e[:, 1].max())}
 
+  methods = [m for m in found if found[m][cells[0]]]  # classical: none with --classical_scenes 0
   result = {"checkpoint": args.checkpoint, "step": step, "source": name,
             "scenes": {"learned": seen, "none": seen, "classical": min(seen, args.classical_scenes)},
             "rot_deg": rots, "trans_m": trans, "thresholds": SUCCESS,
-            "success": {m: success(m) for m in found},
-            "gt_drift": {m: drift(m) for m in ("learned", "classical")}}
+            "success": {m: success(m) for m in methods},
+            "gt_drift": {m: drift(m) for m in ("learned", "classical") if m in methods}}
   out = args.out or os.path.join(args.checkpoint, "basin")
   os.makedirs(out, exist_ok=True)
   with open(os.path.join(out, "basin.json"), "w") as f:
