@@ -1,6 +1,8 @@
 """The refinement's path on oracle features (align/oracle.py): rendered geometry whose energy
 has its minimum exactly at the truth, so the fixed point there measures the path itself."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +22,7 @@ SCENES = synthetic.SyntheticConfig(num_views=1, image_hw=(112, 154), lidar_beams
 SEEDS = [synthetic.HELD_OUT_START + i for i in range(4)]  # rooms and streets, held out
 
 
+@functools.lru_cache(maxsize=None)  # each scene rendered once for the tests below
 def _oracle(seed):
   sample = synthetic.render_sample(seed, SCENES)
   depth, normals = synthetic.view0_geometry(seed, SCENES)
@@ -30,12 +33,17 @@ def _oracle(seed):
   return sample, levels, maps
 
 
-def _errors(sample, levels, maps, T_start, config):
-  run = jax.jit(lambda T, lv: refine(T, jnp.asarray(sample.points)[None], lv,
-                                     jnp.asarray(sample.intrinsics[:1]), SCENES.image_hw, config,
-                                     0.0, maps).T_levels)
-  T_levels = run(jnp.asarray(T_start, jnp.float32)[None], levels)
-  rot, trans = geo.pose_error(T_levels[:, 0], jnp.asarray(sample.T_cam0_scan)[None])
+def _errors(sample, levels, maps, T_starts, config):
+  """Per start of T_starts [S, 4, 4] (one batch), the (rotation deg, translation m) error
+  after each level [L, S]."""
+  starts = jnp.asarray(T_starts, jnp.float32)
+  points = jnp.broadcast_to(jnp.asarray(sample.points), (len(starts),) + sample.points.shape)
+  batched = [jax.tree.map(lambda x: jnp.broadcast_to(x, (len(starts),) + x.shape[1:]), lv)
+             for lv in levels]
+  K = jnp.broadcast_to(jnp.asarray(sample.intrinsics[:1]), (len(starts), 3, 3))
+  T_levels = jax.jit(lambda T, lv: refine(T, points, lv, K, SCENES.image_hw, config, 0.0,
+                                          maps).T_levels)(starts, batched)
+  rot, trans = geo.pose_error(T_levels, jnp.asarray(sample.T_cam0_scan)[None, None])
   return np.rad2deg(np.asarray(rot)), np.asarray(trans)
 
 
@@ -59,10 +67,10 @@ def test_oracle_fixed_point_is_the_truth_and_near_starts_return_to_it(fused_cpu)
   for seed in SEEDS:
     sample, levels, maps = _oracle(seed)
     assert float(levels[0].point_weights.sum()) > 200, seed
-    rot, trans = _errors(sample, levels, maps, sample.T_cam0_scan, config)
-    assert rot.max() <= 0.1 and trans.max() <= 0.01, (seed, rot, trans)
-    rot, trans = _errors(sample, levels, maps, _moved(sample.T_cam0_scan, 2.0, 0.1, seed), config)
-    assert rot[-1] <= 0.1 and trans[-1] <= 0.01, (seed, rot, trans)
+    starts = np.stack([sample.T_cam0_scan, _moved(sample.T_cam0_scan, 2.0, 0.1, seed)])
+    rot, trans = _errors(sample, levels, maps, starts, config)  # both starts in one batch
+    assert rot[:, 0].max() <= 0.1 and trans[:, 0].max() <= 0.01, (seed, rot, trans)
+    assert rot[-1, 1] <= 0.1 and trans[-1, 1] <= 0.01, (seed, rot, trans)
 
 
 def test_normalising_cells_before_sampling_moves_the_fixed_point():
@@ -72,8 +80,9 @@ def test_normalising_cells_before_sampling_moves_the_fixed_point():
   sample, levels, maps = _oracle(SEEDS[2])
   unit = [l._replace(image_features=l2_normalize(l.image_features),
                      point_features=l2_normalize(l.point_features)) for l in levels]
-  rot, _ = _errors(sample, unit, maps, sample.T_cam0_scan, AlignConfig(normalize_features=False))
-  assert rot[-1] > 0.1, rot
+  rot, _ = _errors(sample, unit, maps, sample.T_cam0_scan[None],
+                   AlignConfig(normalize_features=False))
+  assert rot[-1, 0] > 0.1, rot
 
 
 def test_oracle_rejects_an_unknown_point_side():
