@@ -163,17 +163,17 @@ def fit(train: dict, held: dict, name: str) -> dict:
     rot = jnp.minimum(losses.criterion(quat - quat_gt, loss), losses.criterion(quat + quat_gt, loss))
     return jnp.mean(rot + losses.criterion(t - T[:, :3, 3] / z[:, None], loss))
 
-  @jax.jit
-  def step(params, opt, idx):
-    grads = jax.grad(loss_fn)(params, x_train[idx], train["valid"][idx], train["T"][idx],
-                              train["z"][idx])
+  @jax.jit  # the examples are arguments, not constants baked into the program
+  def step(params, opt, rows, idx):
+    grads = jax.grad(loss_fn)(params, *(r[idx] for r in rows))
     updates, opt = tx.update(grads, opt, params)
     return optax.apply_updates(params, updates), opt
 
+  rows = tuple(jnp.asarray(r) for r in (x_train, train["valid"], train["T"], train["z"]))
   rng = np.random.default_rng(_SEED.value)
   start = time.perf_counter()
   for _ in range(_STEPS.value):
-    params, opt = step(params, opt, rng.choice(len(x_train), _BATCH.value, replace=False))
+    params, opt = step(params, opt, rows, rng.choice(len(x_train), _BATCH.value, replace=False))
   seconds = time.perf_counter() - start
   score = lambda d, x: errors(predict(params, x, d["valid"], d["z"]), d["T"])
   seen = {k: v[:len(held["T"])] for k, v in train.items()}

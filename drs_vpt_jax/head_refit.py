@@ -84,8 +84,8 @@ def fit(head: PoseHead, head_params: Any, data: dict[str, np.ndarray], config: H
                                          rows["z_pred"], rows["z"], loss_config)
     return jnp.mean(rot + translation)
 
-  @jax.jit
-  def step(p, opt, idx):
+  @jax.jit  # the cache is an argument: closed over, it would be a constant of the program
+  def step(p, opt, data, idx):  # (hundreds of MB in the executable and the compile cache)
     loss, grads = jax.value_and_grad(loss_fn)(p, jax.tree.map(lambda x: x[idx], data))
     updates, opt = tx.update(grads, opt, p)
     return optax.apply_updates(p, updates), opt, loss
@@ -93,8 +93,8 @@ def fit(head: PoseHead, head_params: Any, data: dict[str, np.ndarray], config: H
   rng, opt, trace = np.random.default_rng(config.seed), tx.init(head_params), []
   size = len(data["z"])
   for _ in range(config.steps):
-    head_params, opt, loss = step(head_params, opt, rng.choice(size, min(config.batch, size),
-                                                               replace=False))
+    head_params, opt, loss = step(head_params, opt, data,
+                                  rng.choice(size, min(config.batch, size), replace=False))
     trace.append(loss)
   trace = np.asarray(jax.device_get(trace))
   return head_params, {"loss_first": float(np.mean(trace[:100])),
