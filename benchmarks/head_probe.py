@@ -76,10 +76,10 @@ def cache_tokens(cfg, model_config, count: int, split: str, params=None
     params = drs_vpt.init_params(model_config, jax.random.key(cfg.seed))["params"]
   else:
     model = drs_vpt.DRSVPT(model_config)
-    trunk = jax.jit(lambda b: head_refit.trunk_outputs(model, params, b)["points"])
+    trunk = jax.jit(lambda p, b: head_refit.trunk_outputs(model, p, b)["points"])
   sonata = Sonata(model_config.sonata)
-  encode = jax.jit(jax.vmap(lambda scan: sonata.apply({"params": params["sonata"]}, scan["feat"],
-                                                      scan)[0]))
+  encode = jax.jit(jax.vmap(lambda p, scan: sonata.apply({"params": p}, scan["feat"], scan)[0],
+                            in_axes=(None, 0)))
   rows, it = [], iter(pipe)
   while sum(len(r["valid"]) for r in rows) < count:
     batch = jax.tree.map(jnp.asarray, next(it))
@@ -87,11 +87,11 @@ def cache_tokens(cfg, model_config, count: int, split: str, params=None
     tokens = lambda x: drs_vpt.gather_rows(x, scan["token_voxel"])
     cam = geo.transform(batch["T_cam0_scan"], scan["coord_0"])
     dist = jnp.where(scan["valid_0"], jnp.linalg.norm(cam, axis=-1), 0.0)
-    rows.append({"sonata": tokens(encode(scan)), "input": tokens(scan["feat"]),
+    rows.append({"sonata": tokens(encode(params["sonata"], scan)), "input": tokens(scan["feat"]),
                  "valid": scan["token_valid"], "T": batch["T_cam0_scan"],
                  "prior": batch["T_cam0_scan_prior"],
                  "z": jnp.sum(dist, 1) / jnp.sum(scan["valid_0"], 1)}
-                | ({"trunk": trunk(batch)} if trained else {}))
+                | ({"trunk": trunk(params, batch)} if trained else {}))
   return {k: np.concatenate([np.asarray(r[k]) for r in rows])[:count] for k in rows[0]}
 
 
