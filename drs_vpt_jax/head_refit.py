@@ -3,7 +3,8 @@
 Trained end to end, the scan-pose head of the synthetic runs stays far above what the trunk's
 outputs allow: on `make train-long`'s trunk the run's own head, one batch of 2 per step, is at
 0.91x / 0.65x the prior (held-out medians), and the same head refitted here at 0.58x / 0.51x
-(0.48x / 0.43x on 512 other unseen scenes; benchmarks/RESULTS.md, "Head refit"). It caches, for
+(0.52x / 0.47x on 256 held-out scenes, 0.48x / 0.43x on 512 unseen training-split ones;
+benchmarks/RESULTS.md, "Head refit" and "Issue 36, session 27"). It caches, for
 `examples` fresh training examples, the trunk's point outputs (what `scan_pose_head` reads) with
 the pose's ground truth and both scene scales of the loss (z of the truth, z~ of the
 predictions), then trains only `scan_pose_head`, from its trained weights, with the model's
