@@ -85,8 +85,10 @@ def fit(head: PoseHead, head_params: Any, data: dict[str, np.ndarray], config: H
                                          rows["z_pred"], rows["z"], loss_config)
     return jnp.mean(rot + translation)
 
-  @jax.jit  # the cache is an argument: closed over, it would be a constant of the program
-  def step(p, opt, data, idx):  # (hundreds of MB in the executable and the compile cache)
+  # The cache is an argument: closed over, it would be a constant of the program (hundreds of
+  # MB in the executable and in the compile cache).
+  @jax.jit
+  def step(p, opt, data, idx):
     loss, grads = jax.value_and_grad(loss_fn)(p, jax.tree.map(lambda x: x[idx], data))
     updates, opt = tx.update(grads, opt, p)
     return optax.apply_updates(p, updates), opt, loss

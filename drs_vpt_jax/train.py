@@ -101,7 +101,8 @@ def _directions(key: jax.Array, n: int, dtype) -> jax.Array:
 
 def ground_truth_starts(key: jax.Array, T_gt: jax.Array, fraction: float, max_rot_deg: float,
                         max_trans_m: float, near_fraction: float | jax.Array = 0.0,
-                        near_rot_deg: float = 2.0, near_trans_m: float = 0.1) -> tuple[jax.Array, jax.Array]:
+                        near_rot_deg: float = 2.0, near_trans_m: float = 0.1
+                        ) -> tuple[jax.Array, jax.Array]:
   """Refinement starts near the truth (PixLoc's training starts) for a `fraction` of the batch.
 
   T_gt [B, 4, 4] moved on the left (camera frame) by a rotation about a uniform axis by
