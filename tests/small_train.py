@@ -109,24 +109,28 @@ def one_cache_key_for_all_processes() -> None:
   the step process 0 compiled and compiled it cold on every run (about 100 s, benchmarks/
   RESULTS.md "Test suite"). jax on GPU shares one executable between processes the same way
   (its key strips the device assignment there). What process 1 then runs is checked as before:
-  both processes' results equal each other and the one-device reference.
-
-  And every process writes the cache, not only process 0: process 1's one-device programs
-  (its init on its own first device) have keys of their own, which it compiled cold on every
-  run (19 s of compiles, measured with cProfile), and the first process to compile the
-  sharded step leaves it for the other (a cold cache: one compile of it, not two)."""
-  from jax._src import cache_key, compiler, distributed  # noqa: PLC0415
+  both processes' results equal each other and the one-device reference."""
+  from jax._src import cache_key  # noqa: PLC0415
   cache_key._hash_accelerator_config = cache_key._hash_devices
+
+
+def every_process_writes_the_cache() -> None:
+  """Let every process write the persistent compile cache, not only process 0 (jax's rule):
+  process 1's one-device programs (its init, on its own first device) have keys of their own,
+  which it compiled cold on every run (19 s of compiles, cProfile), and on a cold cache the
+  process that compiles the sharded step first leaves it for the other (benchmarks/RESULTS.md,
+  "Test suite, session 28")."""
+  from jax._src import compiler, distributed  # noqa: PLC0415
   write = compiler._cache_write
 
-  def every_process_writes(*args, **kwargs):
+  def as_process_0(*args, **kwargs):
     process_id, distributed.global_state.process_id = distributed.global_state.process_id, 0
     try:
       return write(*args, **kwargs)
     finally:
       distributed.global_state.process_id = process_id
 
-  compiler._cache_write = every_process_writes
+  compiler._cache_write = as_process_0
 
 
 def run() -> dict:
@@ -134,6 +138,7 @@ def run() -> dict:
   (the other compiles its step meanwhile) and compares; both report their state's per-leaf
   sums, which one SPMD program makes equal."""
   one_cache_key_for_all_processes()
+  every_process_writes_the_cache()
   cfg, model_config = small_config()
   params = train.init_params(cfg, model_config, jax.random.key(cfg.seed))
   reference = one_device_reference(cfg, model_config, params) if jax.process_index() == 0 else {}
