@@ -25,6 +25,7 @@ import itertools
 import json
 import logging
 import os
+import sys
 import time
 from typing import Any
 
@@ -246,14 +247,30 @@ def evaluate(eval_fn, params, evals) -> dict[str, float]:
   return results
 
 
+def _summary_writer_class():
+  """tensorboardX's SummaryWriter, imported without torch where nothing imported it yet:
+  tensorboardX imports an installed torch only to accept torch tensors (2 s of a run's start
+  with the torch extra, benchmarks/RESULTS.md "Test suite, session 29"), and the writer here
+  is given floats."""
+  hide = "torch" not in sys.modules
+  if hide:
+    sys.modules["torch"] = None  # `import torch` raises ImportError, which tensorboardX allows
+  try:
+    from tensorboardX import SummaryWriter  # noqa: PLC0415
+  finally:
+    if hide:
+      del sys.modules["torch"]
+  return SummaryWriter
+
+
 class MetricWriter:
   """metrics.jsonl (one JSON object per logged step) and TensorBoard event files."""
 
   def __init__(self, workdir: str):
     self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
     try:
-      from tensorboardX import SummaryWriter  # noqa: PLC0415
-      self.tb = SummaryWriter(os.path.join(workdir, "tb")) if jax.process_index() == 0 else None
+      summary_writer = _summary_writer_class()
+      self.tb = summary_writer(os.path.join(workdir, "tb")) if jax.process_index() == 0 else None
     except ImportError:
       self.tb = None
       log.warning("tensorboardX is not installed: metrics go to metrics.jsonl only")
@@ -358,6 +375,28 @@ def build_training(cfg, model_config: drs_vpt.DRSVPTConfig, mesh, params: Any):
   return state, shardings, step
 
 
+def resumed_or_fresh(cfg, model_config: drs_vpt.DRSVPTConfig, mesh, ckpt: Checkpointer,
+                     data_iter) -> tuple[dict, dict, Any]:
+  """(state, shardings, jitted step) of `build_training`: the newest readable checkpoint's
+  state (the data iterator restored in place), else fresh params (`init_params`). A resume
+  builds from the params' shapes alone (`drs_vpt.abstract_params`): the init program's load
+  and run are seconds of every restart (benchmarks/RESULTS.md, "Test suite, session 29")."""
+  if ckpt.steps():
+    state, shardings, step_fn = build_training(cfg, model_config, mesh,
+                                               drs_vpt.abstract_params(model_config))
+    abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                            state, shardings)
+    restored = ckpt.restore_latest(abstract, data_iter)
+    if restored is not None:
+      start, state, _ = restored
+      log.info("resumed from step %d in %s", start, ckpt.directory)
+      print(f"resumed from step {start}", flush=True)
+      return state, shardings, step_fn
+    print(f"no readable checkpoint in {ckpt.directory}: starting afresh", flush=True)
+  params = init_params(cfg, model_config, jax.random.key(cfg.seed))
+  return build_training(cfg, model_config, mesh, params)
+
+
 def train(cfg, workdir: str) -> dict[str, float]:
   """Run (or resume) the training of `cfg` in `workdir`; returns the final evaluation."""
   mesh = parallel.make_mesh(cfg.mesh.data, cfg.mesh.fsdp)
@@ -381,17 +420,9 @@ def _train(cfg, workdir: str, mesh) -> dict[str, float]:
            for name, dataset in evals]
   data_iter = iter(train_data)
 
-  params = init_params(cfg, model_config, jax.random.key(cfg.seed))
-  state, shardings, step_fn = build_training(cfg, model_config, mesh, params)
   ckpt = Checkpointer(workdir, cfg.train.keep, cfg.train.keep_best,
                       best_metric="eval_loss_proxy")
-  abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                          state, shardings)
-  restored = ckpt.restore_latest(abstract, data_iter)
-  if restored is not None:
-    start, state, _ = restored
-    log.info("resumed from step %d in %s", start, ckpt.directory)
-    print(f"resumed from step {start}", flush=True)
+  state, shardings, step_fn = resumed_or_fresh(cfg, model_config, mesh, ckpt, data_iter)
   parallel.barrier("train_start")  # every process restored and built its data
   state = jax.device_put(state, shardings)
   apply = lambda p, b: model.apply({"params": p}, normalize(b["images"]), b["intrinsics"],

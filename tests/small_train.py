@@ -1,31 +1,22 @@
 """The two-process training test's body (tests/test_train.py): a small synthetic set-up built
 as train.py builds it, its step on a data x FSDP mesh over both processes, and the reference."""
 
-import os
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+import small_config
 from drs_vpt_jax import parallel, train
+from drs_vpt_jax.models import drs_vpt
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The rules that shard params over the FSDP axis (a trunk and a head kernel family).
 RULES = ((r"^trunk/pairs_.*kernel$", "fsdp"), (r"^dense_head/.*kernel$", "fsdp"))
 
 
-def small_config():
-  """configs/mix.py:synthetic at one 56 x 70 view, 300 points and 4 examples per host, and its
-  model config."""
-  sys.path.insert(0, os.path.join(ROOT, "configs"))
-  import mix
-  from drs_vpt_jax.models import drs_vpt
-  cfg = mix.get_config("synthetic")
-  cfg.data.sources.synthetic.scenes.image_hw = (56, 70)
-  cfg.data.pipeline.image_hw = (56, 70)
-  cfg.data.pipeline.point_budget = 300
+def config_and_model():
+  """tests/small_config.py at 4 examples per host, and its model config."""
+  cfg = small_config.get_config()
   cfg.data.pipeline.batch_size = 4
   cfg.mesh.rules = RULES
   return cfg, drs_vpt.preset(cfg.model.preset, cfg.model.overrides.to_dict())
@@ -139,7 +130,7 @@ def run() -> dict:
   sums, which one SPMD program makes equal."""
   one_cache_key_for_all_processes()
   every_process_writes_the_cache()
-  cfg, model_config = small_config()
+  cfg, model_config = config_and_model()
   params = train.init_params(cfg, model_config, jax.random.key(cfg.seed))
   reference = one_device_reference(cfg, model_config, params) if jax.process_index() == 0 else {}
   result = sharded_step(cfg, model_config, params)

@@ -3,8 +3,6 @@ preset's train step, as train.py builds it, on a v5e 2x2 mesh with FSDP rules.""
 
 import importlib.util
 import math
-import os
-import sys
 
 import jax
 import pytest
@@ -15,10 +13,8 @@ RULES = ((r"^trunk/pairs_.*kernel$", "fsdp"), (r"^encoder/blocks_.*kernel$", "fs
 
 
 def _config():
-  sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs"))
-  import mix
-  cfg = mix.get_config("synthetic")
-  cfg.data.pipeline.image_hw = (56, 70)
+  import small_config
+  cfg = small_config.get_config()
   cfg.data.pipeline.point_budget = 600
   cfg.mesh.fsdp, cfg.mesh.rules = 2, RULES
   return cfg

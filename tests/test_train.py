@@ -16,11 +16,8 @@ import numpy as np
 from conftest import CHEAP_CODEGEN, HANG_GUARD_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# A small synthetic run: one 56 x 70 view, 300 points, no evaluation, no FLOP count, no head
-# refit.
-SMALL = ["--config.data.sources.synthetic.scenes.image_hw=(56, 70)",
-         "--config.data.pipeline.image_hw=(56, 70)", "--config.data.pipeline.point_budget=300",
-         "--config.eval.batches=0", "--config.train.log_every=1",
+# tests/small_config.py's run: no evaluation, no FLOP count, no head refit.
+SMALL = ["--config.eval.batches=0", "--config.train.log_every=1",
          "--config.train.count_flops=False", "--config.train.head_refit.examples=0"]
 
 
@@ -33,7 +30,7 @@ def _env(**extra):
 
 
 def _train(workdir, steps, every, extra=()):
-  cmd = [sys.executable, "-m", "drs_vpt_jax.train", "--config", "configs/mix.py:synthetic",
+  cmd = [sys.executable, "-m", "drs_vpt_jax.train", "--config", "tests/small_config.py",
          "--workdir", str(workdir), f"--config.train.steps={steps}",
          f"--config.train.checkpoint_every={every}", *SMALL, *extra]
   return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
@@ -204,3 +201,30 @@ def test_two_processes_with_fsdp_equal_one_device_and_nan_guard(tmp_path):
   # The NaN guard on an injected NaN batch: the update is skipped, the state kept, the step counted.
   assert one["ok"] and not one["nan_ok"] and not np.isfinite(one["nan_grad"])
   assert one["nan_unchanged"] and one["nan_step"] == 1
+
+
+def _events(path: str) -> list:
+  """The Event protos of a TensorBoard event file (TFRecord framing: length, CRC, data, CRC)."""
+  import struct
+  from tensorboardX.proto import event_pb2
+  data, events, at = open(path, "rb").read(), [], 0
+  while at < len(data):
+    (length,) = struct.unpack("<Q", data[at:at + 8])
+    events.append(event_pb2.Event.FromString(data[at + 12:at + 12 + length]))
+    at += 12 + length + 4
+  return events
+
+
+def test_metric_writer_writes_jsonl_and_tensorboard_events(tmp_path):
+  from drs_vpt_jax import train
+  torch_before = sys.modules.get("torch")
+  writer = train.MetricWriter(str(tmp_path))
+  assert writer.tb is not None and sys.modules.get("torch") is torch_before
+  writer.write(3, {"loss": 1.5, "grad_norm": 0.25})
+  writer.close()
+  assert json.loads(open(tmp_path / "metrics.jsonl").read()) == {
+      "step": 3, "loss": 1.5, "grad_norm": 0.25}
+  [path] = os.listdir(tmp_path / "tb")
+  scalars = {(v.tag, e.step): v.simple_value for e in _events(str(tmp_path / "tb" / path))
+             for v in e.summary.value}
+  assert scalars == {("loss", 3): 1.5, ("grad_norm", 3): 0.25}
