@@ -313,3 +313,14 @@ def test_rig_search_frees_all_six_and_adds_shifted_starts():
   assert dataclasses.replace(rig, stages=config.stages, start_steps=config.start_steps,
                              start_shift_steps=config.start_shift_steps,
                              orientation_weight=config.orientation_weight) == config
+
+
+def test_few_frame_search_frees_all_six_after_a_rotation_stage():
+  config = ClassicalConfig()
+  few = config.few_frame_search()
+  assert few.stages[0] == (config.stages[0][0], "rot")
+  assert [level for level, _ in few.stages] == [level for level, _ in config.stages]
+  assert {free for _, free in few.stages[1:]} == {"all"}
+  assert few.damping < config.damping and few.num_iters > config.num_iters
+  assert dataclasses.replace(few, stages=config.stages, damping=config.damping,
+                             num_iters=config.num_iters) == config

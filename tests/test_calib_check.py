@@ -92,3 +92,32 @@ def test_a_parked_vehicles_repeated_frames_count_as_one():
             ((image, np.eye(4)), (noisy, np.eye(4)), (other, np.eye(4)), (image, T_moved))]
   result = SimpleNamespace(used=np.ones(4, bool))
   assert _distinct_views(result, frames, CheckConfig()) == [0, 2, 3]
+
+
+def test_three_frames_reach_their_pooled_minimum_and_a_far_correction_is_refused():
+  """Three kitti_object_more frames from a 1.5 deg / 15 cm guess: the few-frame search frees
+  all six and runs to the pooled minimum, 0.18-0.35 deg from KITTI's calibration in 20
+  trials (benchmarks/RESULTS.md, "Classical mode, the few-frame search"), accepted with the
+  translation kept; the same result is refused where the rules allow no correction beyond
+  0.5 deg (max_correction_deg, the guess's basin), the start kept."""
+  from drs_vpt_jax.calib import check, solve, starts
+  from drs_vpt_jax.data.readers import kitti
+  from drs_vpt_jax.evaluation.metrics import geodesic_deg
+  from conftest import require_realdata
+  source = kitti.KittiObject(require_realdata("kitti_object_more"))
+  D = starts.rotation(np.deg2rad([1.0, -1.0, 0.5]))
+  D[:3, 3] = [0.1, -0.08, 0.06]
+  samples = [source[i] for i in range(len(source))]
+  frames = [solve.Frame(s.images[0], s.intrinsics[0], s.points.astype(np.float64),
+                        D @ s.T_cam0_scan.astype(np.float64)) for s in samples]
+  result = solve.calibrate(frames)
+  assert result.config.frees_all_six
+  verdict = check.check(result, frames)
+  assert verdict.status != "rejected", verdict.reason
+  R_err = lambda T, s: geodesic_deg(T[:3, :3] @ s.T_cam0_scan[:3, :3].T)
+  assert R_err(verdict.T_cam_scan[0], samples[0]) < 0.4  # from 1.5 deg
+  T_init = np.stack([f.T_init for f in frames])
+  np.testing.assert_allclose(verdict.T_cam_scan[:, :3, 3], T_init[:, :3, 3])  # kept
+  refused = check.check(result, frames, check.CheckConfig(max_correction_deg=0.5))
+  assert refused.status == "rejected" and "turns the guess" in refused.reason
+  np.testing.assert_array_equal(refused.T_cam_scan, T_init)

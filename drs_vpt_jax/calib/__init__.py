@@ -33,8 +33,11 @@ half a degree) and rotation and translation trade off along a valley, so the sea
     of shifts (`start_shift_steps` x `start_shift_m`) about T_init, all refined in one batched
     call, the lowest final cost wins;
   - staged: each stage is (level, free parameters); the others are held by a large damping.
-    Depth (t_z) is held in the default stages: a few frames barely observe it. Rigs of
-    RIG_FRAMES frames or more search shifts too and free all six (`rig_search`).
+    Depth (t_z) is held in the default stages (one or two frames barely observe it, and
+    freed their translation wanders). FEW_FRAMES to RIG_FRAMES - 1 frames free all six after
+    a rotation stage and run each start down the valley to the pooled minimum
+    (`few_frame_search`: damping 0.1, 30 iterations a stage; three KITTI frames 0.48 -> 0.25
+    deg); rigs of RIG_FRAMES frames or more search shifts too (`rig_search`).
 Only a nearby initial guess converges (about 2 degrees / 20 cm at KITTI's focal length). One
 frame constrains translation weakly, so expect little translation gain: on the shared KITTI
 frames (benchmarks/classical_kitti.py) one frame's rotation error falls in 93-98 % of 1-2 deg /

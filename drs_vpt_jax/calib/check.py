@@ -4,7 +4,15 @@ A result (`calib.solve.calibrate`, one frame or many) is accepted only when the 
 better than its start:
   - the robust chamfer cost at the result, pooled over the frames (the last stage's level, the
     same edge points and weights), must fall below the cost at the start by `min_decrease`
-    (relative); a start the tool cannot improve is rejected and returned unchanged;
+    (relative); a start the tool cannot improve is rejected and returned unchanged. The cost
+    (and each frame's vote) is taken at the reported pose, or where the search solved all six
+    parameters (`ClassicalConfig.frees_all_six`: three frames or more) at the pose it found,
+    translation included, even where the translation is then reported kept at the start: the
+    rotation was fitted with that translation, and at the start's translation the best
+    rotation is the one that absorbs its error (three kitti_object frames: 0.48 deg against
+    the pooled minimum's 0.25). One or two frames, whose freed translation wanders, are judged
+    where reported (a DGP frame's cost fell 5.3 % with its translation moved and its rotation
+    went 1.76 -> 1.96 deg);
   - the Gauss-Newton Hessian of that cost at the result, sum_f J_f^T W_f J_f over the 6-DoF left
     twist of the camera (the solver's own normal equations: W the point and pixel weights times
     the robust kernel's IRLS weights), says
@@ -112,6 +120,11 @@ class CheckConfig:
   # single-frame results worse than the start, benchmarks/RESULTS.md.)
   held_translation_m: float = 0.2
   max_held_bias_deg: float = 1.0
+  # The search refines a nearby guess (starts within 1.5 deg, a basin of about 2 deg: within
+  # 2 deg / 20 cm of the truth); a correction turning the guess farther than this found another
+  # minimum than the guess's (a rendered three-street rig with walls 3.5 m away: 1.0 -> 4.1 deg,
+  # every frame's cost lower).
+  max_correction_deg: float = 3.0
 
   def __post_init__(self):
     if self.min_frames < 1:
@@ -221,8 +234,8 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   H = problem.hessian(result.T_cam_scan)
   depth = problem.median_depth(result.T_cam_scan)
   sigma, weak, weak_vectors = _observability(H, depth, rules)
-  # The translation is refined only where both halves vouch for it; with fewer frames (the
-  # search held t_z; `ClassicalConfig.rig_search`) or a half that does not, the rotation alone is.
+  # From min_subset_frames frames the halves vouch for the translation; with fewer, its sigma
+  # per axis does (`_translation_kept`); where neither, the rotation alone is refined.
   subsets = {}
   if result.used.sum() >= rules.min_subset_frames:
     halves = _halves(result, frames)
@@ -233,11 +246,13 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     weak = tuple(dict.fromkeys(weak + ("translation",)))
   elif kept.any():
     weak = tuple(dict.fromkeys(weak + tuple(f"t_{a} (kept)" for a, k in zip("xyz", kept) if k)))
-  T = _corrected(_keep_start_along(weak_vectors, result.correction, depth), T_init, kept)
-  c1, f1 = problem.cost(T)
+  D = _keep_start_along(weak_vectors, result.correction, depth)
+  T = _corrected(D, T_init, kept)
+  judged = _corrected(D, T_init, False) if result.config.frees_all_six else T
+  c1, f1 = problem.cost(judged)
   if problem.config != result.config:  # each frame votes on the map the search ran on
     votes = _problem(result, frames, plain=False)
-    f0, f1 = votes.cost(T_init)[1], votes.cost(T)[1]
+    f0, f1 = votes.cost(T_init)[1], votes.cost(judged)[1]
   frame_costs = np.stack([f0, f1], 1).tolist()
   keep = lambda reason: Verdict("rejected", f"rejected: {reason}; the start is kept", T_init,
                                 c0, c1, sigma, weak, subsets, frame_costs)
@@ -248,6 +263,11 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if rival is not None and rival[0] < 1.0 + margin and rival[1] > far:
     return keep(f"ambiguous: another minimum {rival[1]:.2f} deg / {rival[2]:.3f} m from the "
                 f"result costs only {100 * (rival[0] - 1):.2f} % more")
+  turn = float(geodesic_deg(D[:3, :3]))
+  if turn > rules.max_correction_deg:
+    return keep(f"the correction turns the guess by {turn:.2f} deg, farther than the "
+                f"{rules.max_correction_deg:g} deg a nearby guess is refined from: another "
+                f"minimum than the guess's")
   if not c1 < c0 * (1.0 - rules.min_decrease):
     return keep(f"the cost did not fall by {100 * rules.min_decrease:g} % ({c0:.4f} -> {c1:.4f})")
   rose = [int(np.flatnonzero(result.used)[k]) for k in views

@@ -10,6 +10,7 @@ from drs_vpt_jax.align.types import AlignConfig
 from drs_vpt_jax.align.robust import RobustKernel
 
 RIG_FRAMES = 8  # frames from which a rig's translation is solved and checked (by halves)
+FEW_FRAMES = 3  # frames from which the search frees all six parameters (`few_frame_search`)
 FROZEN = 1e4  # Marquardt damping that holds a parameter (relative to its Hessian diagonal)
 # Free components of the twist (v_x, v_y, v_z, omega_x, omega_y, omega_z) per kind of stage.
 FREE = {"rot": (0, 0, 0, 1, 1, 1), "xy": (1, 1, 0, 0, 0, 0), "rot+xy": (1, 1, 0, 1, 1, 1),
@@ -95,6 +96,25 @@ class ClassicalConfig:
     return dataclasses.replace(self, stages=tuple((level, "all") for level, _ in self.stages),
                                start_steps=(1, 1, 0), start_shift_steps=(1, 1, 1),
                                orientation_weight=0.0)
+
+  def few_frame_search(self) -> ClassicalConfig:
+    """This config for FEW_FRAMES to RIG_FRAMES - 1 frames: all six parameters free after the
+    first stage, damping 0.1 and 30 iterations a stage, so that every start runs down the valley
+    a 10-20 cm translation error and the rotation it turns form to the pooled minimum. With
+    the default stages the search stopped where it entered the valley, the rotation absorbing
+    the start's translation (three kitti_object frames: 0.48 deg median; with the translation
+    at the truth 0.15); run to the minimum, every start of that rig ends at the same pose, 0.25
+    deg / 0.10 m from KITTI's calibration (benchmarks/RESULTS.md, "Classical mode, the few-
+    frame search"). The translation of that minimum is reported only per axis where the
+    self-check's sigma pins it. One or two frames keep the default: freed, their translation
+    wandered (rendered streets' single frames 0.14 -> 0.26 m, 3 of 60 accepted worse)."""
+    return dataclasses.replace(self, stages=((self.stages[0][0], "rot"),) + tuple(
+        (level, "all") for level, _ in self.stages[1:]), damping=0.1, num_iters=30)
+
+  @property
+  def frees_all_six(self) -> bool:
+    """Whether the last stage solves all six parameters (`few_frame_search`, `rig_search`)."""
+    return FREE[self.stages[-1][1]] == FREE["all"]
 
   @property
   def channels(self) -> int:

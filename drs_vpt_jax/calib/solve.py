@@ -32,7 +32,8 @@ from drs_vpt_jax.align.gauss_newton import shared_gauss_newton
 from drs_vpt_jax.align.types import PyramidLevel
 from drs_vpt_jax.align.refine import level_intrinsics
 from drs_vpt_jax.calib import image_edges, scan_edges
-from drs_vpt_jax.calib.config import FREE, FROZEN, RIG_FRAMES, ClassicalConfig, check_inputs
+from drs_vpt_jax.calib.config import (FEW_FRAMES, FREE, FROZEN, RIG_FRAMES, ClassicalConfig,
+                                      check_inputs)
 from drs_vpt_jax.calib.starts import start_poses
 from drs_vpt_jax.evaluation.metrics import geodesic_deg
 
@@ -222,7 +223,8 @@ def correction_of(T: np.ndarray, T_init: np.ndarray) -> np.ndarray:
 def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig()
               ) -> Calibration:
   """Refine the extrinsic of F >= 1 frames from their nearby guesses (module docstring); with
-  `RIG_FRAMES` frames or more in the solve, by `config.rig_search()`.
+  `RIG_FRAMES` frames or more in the solve, by `config.rig_search()`, with `FEW_FRAMES` or more
+  by `config.few_frame_search()`.
 
   Raises ValueError naming a bad input (and its frame). Never returns NaN: on failure the
   guesses are returned, failed = True and cost = inf.
@@ -236,8 +238,11 @@ def calibrate(frames: Sequence[Frame], config: ClassicalConfig = ClassicalConfig
   # The edge points do not depend on the search (the rig search leaves their settings alone).
   points = [scan_edges.edge_points(f.points, f.T_init, f.K, f.image.shape[:2], config)
             for f in frames]
-  if sum(len(p[0]) >= config.min_edge_points for p in points) >= RIG_FRAMES:
+  solved = sum(len(p[0]) >= config.min_edge_points for p in points)
+  if solved >= RIG_FRAMES:
     config = config.rig_search()  # before the maps: its plain map needs no orientation channels
+  elif solved >= FEW_FRAMES:
+    config = config.few_frame_search()
   edges = tuple(frame_edges(f, p, canvas, config) for f, p in zip(frames, points))
   return solve(frames, edges, canvas, config)
 
