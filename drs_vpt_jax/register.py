@@ -237,10 +237,11 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--frames", help="items of --source: i,j,k or start:stop (default all)")
   p.add_argument("--min-frames", type=int, default=3,
                  help="classical mode: distinct frames a result needs to be accepted (1 "
-                 "judges one frame alone: on the shared KITTI and tri_dgp frames 0 of 32 "
-                 "accepted single-frame results were worse than their start, 33-100 %% "
-                 "refused; on rendered streets with walls 2-10 m away 1 of 11, 87-100 %% "
-                 "refused; benchmarks/RESULTS.md, 'Classical mode: a held translation')")
+                 "judges one frame alone: on the shared KITTI and tri_dgp frames 0 of 150 "
+                 "single-frame trials accepted a result worse than its start, 43-100 %% "
+                 "refused; on rendered streets with walls 2-10 m away 1 of 240, 87-100 %% "
+                 "refused. Three frames: 0 of 40 KITTI trials worse, none refused; "
+                 "benchmarks/RESULTS.md, 'Classical mode, the few-frame search')")
   p.add_argument("--start-translation-error", type=float, default=0.2, metavar="M",
                  help="classical mode: how far the start's translation may be off, metres "
                  "(0.2). Where the translation stays at the start, a result is refused if an "
