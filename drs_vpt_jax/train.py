@@ -250,7 +250,7 @@ def evaluate(eval_fn, params, evals) -> dict[str, float]:
 def _summary_writer_class():
   """tensorboardX's SummaryWriter, imported without torch where nothing imported it yet:
   tensorboardX imports an installed torch only to accept torch tensors (2 s of a run's start
-  with the torch extra, benchmarks/RESULTS.md "Test suite, session 29"), and the writer here
+  with the torch extra, benchmarks/RESULTS.md "Test suite, sessions 29-30"), and the writer here
   is given floats."""
   hide = "torch" not in sys.modules
   if hide:
@@ -380,7 +380,7 @@ def resumed_or_fresh(cfg, model_config: drs_vpt.DRSVPTConfig, mesh, ckpt: Checkp
   """(state, shardings, jitted step) of `build_training`: the newest readable checkpoint's
   state (the data iterator restored in place), else fresh params (`init_params`). A resume
   builds from the params' shapes alone (`drs_vpt.abstract_params`): the init program's load
-  and run are seconds of every restart (benchmarks/RESULTS.md, "Test suite, session 29")."""
+  and run are seconds of every restart (benchmarks/RESULTS.md, "Test suite, sessions 29-30")."""
   if ckpt.steps():
     state, shardings, step_fn = build_training(cfg, model_config, mesh,
                                                drs_vpt.abstract_params(model_config))

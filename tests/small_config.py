@@ -3,7 +3,7 @@ the time limit, the two-process FSDP step, the TPU compile): one 56 x 70 view, 3
 and the tiny preset with three Sonata stages and two pyramid levels. Every kind of module and
 step of the tiny model is in it (Sonata's pooling and unpooling, the coarse-to-fine
 refinement), in a smaller program: its TPU compile and trace 126 -> 89 s, alone
-(benchmarks/RESULTS.md, "Test suite, session 29"). A config file for `python -m
+(benchmarks/RESULTS.md, "Test suite, sessions 29-30"). A config file for `python -m
 drs_vpt_jax.train --config tests/small_config.py`, whose flags cannot add override keys."""
 
 import os
