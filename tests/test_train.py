@@ -204,7 +204,8 @@ def test_two_processes_with_fsdp_equal_one_device_and_nan_guard(tmp_path):
 
 
 def _events(path: str) -> list:
-  """The Event protos of a TensorBoard event file (TFRecord framing: length, CRC, data, CRC)."""
+  """The Event protos of a TensorBoard event file (TFRecord framing: length, CRC, data, CRC),
+  read here because tensorboardX only writes them and tensorboard is not a dependency."""
   import struct
   from tensorboardX.proto import event_pb2
   data, events, at = open(path, "rb").read(), [], 0
