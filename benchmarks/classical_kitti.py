@@ -3,7 +3,7 @@ prints JSON.
 
   python benchmarks/classical_kitti.py [--folder kitti_object ... | --source S --root DIR
       [--option key=value] [--frames 0:50:5] | --synthetic N [--first-seed 1]] [--mode both]
-      [--trials 10] [--seed 0] [--min-frames 3] [--set FIELD=VALUE ...]
+      [--trials 10] [--seed 0] [--min-frames 3] [--store-origin X,Y,Z] [--set FIELD=VALUE ...]
 
 Frames: the KITTI object folders `--folder` of ../shared/realdata (repeat it to pool several,
 e.g. all the real frames here: --folder kitti_object --folder kitti_object_more); or the items
@@ -70,6 +70,14 @@ def folder_frames(folders: list[str]) -> list[tuple]:
   """kitti_frames of the ../shared/realdata folders; names prefixed by the folder if several."""
   return [(f"{folder}/{name}" if len(folders) > 1 else name, *rest) for folder in folders
           for name, *rest in kitti_frames(os.path.join(REALDATA, folder))]
+
+
+def stored_at(frames: list[tuple], origin: np.ndarray) -> list[tuple]:
+  """The frames with each sweep stored in a frame whose origin is `origin` of the sensor's (as
+  DGP stores its sweeps in the vehicle's frame): the same poses, points - origin."""
+  shift = np.eye(4)
+  shift[:3, 3] = origin
+  return [(name, image, K, points - origin, T @ shift) for name, image, K, points, T in frames]
 
 
 def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
@@ -189,6 +197,10 @@ def main():
   parser.add_argument("--start", default="1,2,0.1,0.2", metavar="DEG0,DEG1,M0,M1",
                       help="the starts' rotation (deg) and translation (m) ranges; 0,0,0,0 "
                            "starts at the truth")
+  parser.add_argument("--store-origin", metavar="X,Y,Z",
+                      help="store every sweep with its origin at this point of the sensor's "
+                           "frame, e.g. 0,0,-1.73: the ground beneath the rendered streets' "
+                           "sensor (a sweep in the vehicle's frame, as DGP stores it)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="a ClassicalConfig field, e.g. --set orientation_weight=0.5")
   parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
@@ -204,6 +216,8 @@ def main():
   frames = (synthetic_frames(args.synthetic, args.first_seed) if args.synthetic else
             source_frames(args) if args.source else
             folder_frames(args.folder or ["kitti_object"]))
+  if args.store_origin:
+    frames = stored_at(frames, np.array([float(v) for v in args.store_origin.split(",")]))
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}

@@ -2,6 +2,7 @@
 edge and on depth jumps, a rendered scene, bad input, and refinement on the real KITTI frames."""
 
 import dataclasses
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -120,7 +121,7 @@ def test_oriented_chamfer_reads_an_edge_along_the_contour_as_the_chamfer_map_doe
   points = rays * (np.where(box, 10.0, 20.0) / rays[:, 2])[:, None]
   K = np.array([[400.0, 0, 240], [0, 400, 120], [0, 0, 1]])
   config = ClassicalConfig(orientation_weight=0.5)
-  P, _, normal, _ = scan_edges.edge_points(points, np.eye(4), K, (240, 480), config)
+  P, _, normal, _, _ = scan_edges.edge_points(points, np.eye(4), K, (240, 480), config)
   uv = viz.project_scan(P, np.eye(4), K, (240, 480))[0]
   side = np.abs(uv[:, 0] - 240) > 30  # left and right sides (x = +-35 px), away from corners
   top = np.abs(uv[:, 1] - 120) > 25  # top and bottom (y = +-28 px)
@@ -158,6 +159,38 @@ def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
   assert relative(unfiltered) > 0.05  # ring-to-ring range steps look like jumps ...
   assert relative(jump) == 0.0  # ... but the opposite ring is nearer by as much: a slope
 
+
+
+def test_hidden_pairs_matches_brute_force():
+  rng = np.random.default_rng(0)
+  rays = rng.normal([0, 0, 1], 0.002, (400, 3))
+  points = rays / np.linalg.norm(rays, axis=1, keepdims=True) * rng.uniform(2, 10, (400, 1))
+  view = np.array([0.0, 0.0, 0.0])
+  d = points / np.linalg.norm(points, axis=1, keepdims=True)
+  angle = np.degrees(np.arccos(np.clip(d @ d.T, -1, 1)))
+  r = np.linalg.norm(points, axis=1)
+  ratio = np.maximum(r[:, None], r[None]) / np.minimum(r[:, None], r[None])
+  brute = int(np.sum(np.triu((angle <= 0.1) & (ratio > 1.2), 1)))
+  assert brute > 20 and scan_edges.hidden_pairs(points, view) == brute
+
+
+def test_contour_rays_start_at_the_camera_where_the_scan_origin_is_not_the_sensor():
+  """A sweep stored with its origin near the ground beneath the sensor (as DGP's vehicle frame
+  stores it): seen from there the road hides itself and looks like contours everywhere."""
+  rays, _ = _ray_grid(np.arange(-40, 40.01, 0.2), np.arange(-24, -1.9, 0.4))
+  rays += np.random.default_rng(0).normal(0, 5e-4, rays.shape)  # not quite a grid (0.03 deg)
+  rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+  ground = rays * (1.7 / -rays[:, 1:2]) * [1, 1, -1]  # the plane y = -1.7, ahead (z > 0)
+  ground = ground[np.linalg.norm(ground, axis=1) < 50]
+  sensor = np.array([0.0, 1.5, 0.0])  # in the stored frame, whose origin is 0.2 m up
+  points, T = ground + sensor, np.eye(4)
+  T[:3, 3] = -sensor  # the camera at the sensor
+  K, hw = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]), (240, 320)
+  assert np.allclose(scan_edges.viewpoint(points, T), sensor)
+  assert np.allclose(scan_edges.viewpoint(ground, np.eye(4)), 0.0)  # stored at the sensor
+  off = ClassicalConfig(viewpoint_ratio=0.0)
+  road_edges = len(scan_edges.edge_points(points, T, K, hw, off)[0])  # 403
+  assert road_edges > 300 and len(scan_edges.edge_points(points, T, K, hw)[0]) < road_edges / 4
 
 # -------------------------------------------------------------------- a rendered scene
 
@@ -324,3 +357,31 @@ def test_few_frame_search_frees_all_six_after_a_rotation_stage():
   assert few.damping < config.damping and few.num_iters > config.num_iters
   assert dataclasses.replace(few, stages=config.stages, damping=config.damping,
                              num_iters=config.num_iters) == config
+
+
+def test_a_vehicle_frame_sweep_needs_three_views():
+  """TRI's DGP scene stores its sweep in the vehicle's frame (origin near the ground): from
+  the camera's centre fewer edge points lie on the road (z < 0.3 m; CAMERA_01: 58 % from the
+  origin, 25 % from the camera), and one such frame is refused even where min_frames allows
+  one: a CAMERA_05 trial of benchmarks/classical_kitti.py (seed 0, its fourth start, 1.69 deg
+  off) that every other rule accepts (to 1.09 deg)."""
+  from drs_vpt_jax.data.sources import make_source
+  root = os.path.join(require_realdata("tri_dgp"), "scene_01")
+  sample = lambda camera: make_source({"kind": "dgp", "root": root, "camera": camera})[0]
+  s = sample("CAMERA_01")
+  points, T = s.points.astype(np.float64), s.T_cam0_scan.astype(np.float64)
+  K, hw = s.intrinsics[0].astype(np.float64), s.images[0].shape[:2]
+  road = lambda config: np.mean(scan_edges.edge_points(points, T, K, hw, config)[0][:, 2] < 0.3)
+  assert road(ClassicalConfig(viewpoint_ratio=0.0)) > 0.5 > 0.35 > road(ClassicalConfig())
+  s = sample("CAMERA_05")
+  rng = np.random.default_rng(0)
+  D = [starts.perturbation(rng) for _ in range(4)][-1]
+  frame = solve.Frame(s.images[0], s.intrinsics[0].astype(np.float64),
+                      s.points.astype(np.float64), D @ s.T_cam0_scan.astype(np.float64))
+  result = solve.calibrate([frame])
+  assert np.any(result.edges[0].viewpoint)
+  alone = check.check(result, [frame], check.CheckConfig(min_frames=1, off_sensor_min_frames=1))
+  assert alone.status != "rejected", alone.reason
+  verdict = check.check(result, [frame], check.CheckConfig(min_frames=1))
+  assert verdict.status == "rejected" and "sensor's frame" in verdict.reason, verdict.reason
+  np.testing.assert_array_equal(verdict.T_cam_scan[0], frame.T_init)

@@ -17,7 +17,9 @@ depth discontinuities (occluding contours) should project onto image edges.
     fragments", PAMI 2008; Liu et al., "Fast directional chamfer matching", CVPR 2010).
   scan: for each point, the range jump to its k nearest viewing rays from the scan origin
     (k-NN on unit directions, so any unordered cloud works, not only ring-ordered sweeps), in
-    the spirit of Levinson & Thrun (RSS 2013). A jump counts when the point is in front of an
+    the spirit of Levinson & Thrun (RSS 2013); from the camera's centre instead where far more
+    points hide behind others seen from the origin, as in a sweep stored in the vehicle's
+    frame (`scan_edges.viewpoint`). A jump counts when the point is in front of an
     adjacent neighbour (none nearer in about the same direction) by `min_jump` metres and
     `min_rel_jump` of its range, and the neighbour on the opposite side is not nearer by a
     comparable amount: occluding contours (one point wide) and thin poles pass, surfaces seen

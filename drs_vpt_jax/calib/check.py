@@ -54,7 +54,8 @@ better than its start:
     edges' median depth d turns it by up to atan(held / d); above `max_held_bias_deg` the
     result is refused (near walls: the edges cannot tell the rotation from the offset);
   - at least `min_frames` frames (3): one frame's cost and votes do not tell a better pose from
-    a worse one often enough (see CheckConfig).
+    a worse one often enough (see CheckConfig); at least `off_sensor_min_frames` where the
+    sweep's contours were found from the camera's centre (`scan_edges.viewpoint`).
 """
 
 from __future__ import annotations
@@ -125,6 +126,12 @@ class CheckConfig:
   # minimum than the guess's (a rendered three-street rig with walls 3.5 m away: 1.0 -> 4.1 deg,
   # every frame's cost lower).
   max_correction_deg: float = 3.0
+  # Distinct frames a result needs, whatever min_frames says, where the contours were found
+  # from the camera's centre (a sweep not in its sensor's frame, `scan_edges.viewpoint`): the
+  # sensor saw each contour from elsewhere, so its points sit off the camera's contour by the
+  # parallax (baseline x (1/d_near - 1/d_far): 1 m at 10 / 20 m, 3 deg), a bias one view
+  # cannot average out (tri_dgp CAMERA_05 alone: 11 of 30 accepted, 2 worse than the start).
+  off_sensor_min_frames: int = 3
 
   def __post_init__(self):
     if self.min_frames < 1:
@@ -280,13 +287,18 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
   if subsets and subsets["rot_deg"] > rules.max_subset_deg:
     return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                 f"{subsets['trans_m']:.3f} m")
-  if len(views) < rules.min_frames:
+  off_sensor = any(np.any(e.viewpoint) for e, u in zip(result.edges, result.used) if u)
+  frames_needed = max(rules.min_frames, rules.off_sensor_min_frames if off_sensor else 1)
+  if len(views) < frames_needed:
     repeats = f" ({len(frame_costs) - len(views)} repeat another's view)" if (
         len(views) < len(frame_costs)) else ""
+    why = (f"the sweep is not in its sensor's frame (its contours were found from the camera's "
+           f"centre): calibrate {frames_needed} or more distinct frames of the rig together"
+           if frames_needed > rules.min_frames else
+           f"calibrate {rules.min_frames} or more frames of the rig together, or lower "
+           f"min_frames (register --min-frames)")
     return keep(f"{len(views)} distinct frame(s){repeats} cannot vouch for the result (cost "
-                f"{c0:.4f} -> "
-                f"{c1:.4f}; T_levels holds it): calibrate {rules.min_frames} or more frames of "
-                f"the rig together, or lower min_frames (register --min-frames)")
+                f"{c0:.4f} -> {c1:.4f}; T_levels holds it): {why}")
   bias = np.degrees(np.arctan2(rules.held_translation_m, depth))
   if (kept[0] or kept[1]) and bias > rules.max_held_bias_deg:
     return keep(f"the translation is held at the start, and with the edges at a median depth of "

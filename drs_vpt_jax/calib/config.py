@@ -63,7 +63,15 @@ class ClassicalConfig:
   max_ramp: float = 0.3  # opposite neighbour nearer by more than this x jump: a slope, no edge
   jump_cap: float = 5.0  # metres
   contour_shift: float = 0.5  # edge points moved this share toward the background ray
-  range_limits: tuple[float, float] = (1.0, 80.0)  # metres from the scan origin
+  range_limits: tuple[float, float] = (1.0, 80.0)  # metres from the viewpoint
+  # Contour rays start at the camera's centre instead of the scan origin where from the origin
+  # this many times more points hide behind others (`scan_edges.viewpoint`; 0: always the
+  # origin). On the shared DGP scene, whose sweeps are in the vehicle frame, fewer edge points
+  # lie on the road (CAMERA_01 58 -> 25 %), and the cost rises away from the truth instead of
+  # falling; the self-check then asks for CheckConfig.off_sensor_min_frames distinct frames
+  # (one CAMERA_05 frame accepted 2 of 30 trials worse). KITTI and rendered streets keep the
+  # origin (benchmarks/RESULTS.md, "Classical mode: where the contour rays start").
+  viewpoint_ratio: float = 3.0
   view_margin: float = 0.05  # share of the image size kept around the view at T_init
   min_edge_points: int = 50  # fewer: no refinement, failed
   # Start results this far from the winner (frame 0) are another minimum (`Calibration.rival`).

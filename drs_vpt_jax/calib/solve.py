@@ -42,7 +42,7 @@ class Frame(NamedTuple):
   """One image + sweep pair of the rig."""
   image: np.ndarray  # uint8 [H, W, 3] RGB
   K: np.ndarray  # [3, 3] at the image's resolution
-  points: np.ndarray  # [N, 3] scan frame (its origin is the sensor)
+  points: np.ndarray  # [N, 3] scan frame (its origin the sensor, else `scan_edges.viewpoint`)
   T_init: np.ndarray  # [4, 4] the guess of T_cam_scan
 
 
@@ -55,6 +55,7 @@ class FrameEdges(NamedTuple):
   point_weights: np.ndarray  # [M]
   normals: np.ndarray  # [M, 2] their contours' normals in the image at T_init
   discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
+  viewpoint: np.ndarray  # [3] where the contour rays started (`scan_edges.viewpoint`)
 
 
 class Calibration(NamedTuple):
