@@ -75,9 +75,15 @@ def folder_frames(folders: list[str]) -> list[tuple]:
 def stored_at(frames: list[tuple], origin: np.ndarray) -> list[tuple]:
   """The frames with each sweep stored in a frame whose origin is `origin` of the sensor's (as
   DGP stores its sweeps in the vehicle's frame): the same poses, points - origin."""
-  shift = np.eye(4)
-  shift[:3, 3] = origin
-  return [(name, image, K, points - origin, T @ shift) for name, image, K, points, T in frames]
+  return [(name, image, K, points - origin, T @ translation(origin))
+          for name, image, K, points, T in frames]
+
+
+def translation(t: np.ndarray) -> np.ndarray:
+  """[4, 4] the translation by t [3]."""
+  T = np.eye(4)
+  T[:3, 3] = t
+  return T
 
 
 def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
@@ -86,8 +92,10 @@ def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
   return [(f"street_{first + k}", *frame[1:]) for k, frame in enumerate(_frames(streets(n, first)))]
 
 
-def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config) -> dict:
-  """One calibration of the frames from their truths moved by D: errors, verdict, seconds."""
+def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config,
+           origin: np.ndarray = np.zeros(3)) -> dict:
+  """One calibration of the frames from their truths moved by D: errors (of T_cam_scan in the
+  sensor's frame, the sweeps stored at `origin` of it: `stored_at`), verdict, seconds."""
   from drs_vpt_jax.calib import check, solve
   inputs = [solve.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
@@ -95,7 +103,8 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config) -> di
   seconds = time.perf_counter() - start
   verdict = check.check(result, inputs, rules)
   truth = [f[4] for f in frames]
-  mean = lambda poses: tuple(np.mean([pose_errors(T, T_true)[k] for T, T_true in
+  back = translation(-origin)  # from the stored frame to the sensor's
+  mean = lambda poses: tuple(np.mean([pose_errors(T @ back, T_true @ back)[k] for T, T_true in
                                       zip(poses, truth)]) for k in (0, 1))
   (r0, t0), (r1, t1), (r2, t2) = (mean([f.T_init for f in inputs]), mean(result.T_cam_scan),
                                   mean(verdict.T_cam_scan))
@@ -109,21 +118,21 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config) -> di
 
 
 def run(frames: list[tuple], modes: list[str], trials: int, seed: int, rules, config,
-        start: tuple = ((1.0, 2.0), (0.1, 0.2))) -> dict:
+        start: tuple = ((1.0, 2.0), (0.1, 0.2)), origin: np.ndarray = np.zeros(3)) -> dict:
   from drs_vpt_jax.calib import starts
   out, timer = {"config": repr(config)}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], starts.perturbation(rng, *start), timer, rules, config)
+      rows += [_trial([frame], starts.perturbation(rng, *start), timer, rules, config, origin)
                for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, starts.perturbation(rng, *start), timer, rules, config)
+    rows = [_trial(frames, starts.perturbation(rng, *start), timer, rules, config, origin)
             for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
@@ -200,7 +209,8 @@ def main():
   parser.add_argument("--store-origin", metavar="X,Y,Z",
                       help="store every sweep with its origin at this point of the sensor's "
                            "frame, e.g. 0,0,-1.73: the ground beneath the rendered streets' "
-                           "sensor (a sweep in the vehicle's frame, as DGP stores it)")
+                           "sensor (a sweep in the vehicle's frame, as DGP stores it); errors "
+                           "are of T_cam_scan in the sensor's frame")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="a ClassicalConfig field, e.g. --set orientation_weight=0.5")
   parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
@@ -216,8 +226,8 @@ def main():
   frames = (synthetic_frames(args.synthetic, args.first_seed) if args.synthetic else
             source_frames(args) if args.source else
             folder_frames(args.folder or ["kitti_object"]))
-  if args.store_origin:
-    frames = stored_at(frames, np.array([float(v) for v in args.store_origin.split(",")]))
+  origin = np.array([float(v) for v in (args.store_origin or "0,0,0").split(",")])
+  frames = stored_at(frames, origin)
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}
@@ -226,7 +236,8 @@ def main():
   out["start"] = {"rot_deg": [d0, d1], "trans_m": [m0, m1]}
   rules = settings(CheckConfig, [f"min_frames={args.min_frames}"] + args.rule, parser)
   out["rules"] = repr(rules)
-  out.update(run(frames, modes, args.trials, args.seed, rules, config, ((d0, d1), (m0, m1))))
+  out.update(run(frames, modes, args.trials, args.seed, rules, config, ((d0, d1), (m0, m1)),
+                 origin))
   print(json.dumps(out, indent=1))
 
 

@@ -160,18 +160,18 @@ def test_depth_discontinuity_ignores_ground_seen_at_grazing_angles():
   assert relative(jump) == 0.0  # ... but the opposite ring is nearer by as much: a slope
 
 
-
-def test_hidden_pairs_matches_brute_force():
+def test_hidden_points_match_brute_force():
   rng = np.random.default_rng(0)
   rays = rng.normal([0, 0, 1], 0.002, (400, 3))
   points = rays / np.linalg.norm(rays, axis=1, keepdims=True) * rng.uniform(2, 10, (400, 1))
-  view = np.array([0.0, 0.0, 0.0])
   d = points / np.linalg.norm(points, axis=1, keepdims=True)
   angle = np.degrees(np.arccos(np.clip(d @ d.T, -1, 1)))
   r = np.linalg.norm(points, axis=1)
-  ratio = np.maximum(r[:, None], r[None]) / np.minimum(r[:, None], r[None])
-  brute = int(np.sum(np.triu((angle <= 0.1) & (ratio > 1.2), 1)))
-  assert brute > 20 and scan_edges.hidden_pairs(points, view) == brute
+  behind = (angle <= 0.1) & (r[:, None] > 1.2 * r[None])  # [i, j]: j hides i
+  brute = int(np.sum(behind.any(1)))
+  assert 20 < brute < 400
+  assert scan_edges.hidden_points(points, np.zeros(3), neighbours=400) == brute
+  assert scan_edges.hidden_points(points, np.zeros(3)) <= brute  # 8 neighbours: a lower bound
 
 
 def test_contour_rays_start_at_the_camera_where_the_scan_origin_is_not_the_sensor():
@@ -189,8 +189,15 @@ def test_contour_rays_start_at_the_camera_where_the_scan_origin_is_not_the_senso
   assert np.allclose(scan_edges.viewpoint(points, T), sensor)
   assert np.allclose(scan_edges.viewpoint(ground, np.eye(4)), 0.0)  # stored at the sensor
   off = ClassicalConfig(viewpoint_ratio=0.0)
-  road_edges = len(scan_edges.edge_points(points, T, K, hw, off)[0])  # 403
-  assert road_edges > 300 and len(scan_edges.edge_points(points, T, K, hw)[0]) < road_edges / 4
+  road_edges = len(scan_edges.edge_points(points, T, K, hw, off)[0])  # measured: 403
+  edges = scan_edges.edge_points(points, T, K, hw)
+  assert road_edges > 300 and len(edges[0]) < road_edges / 4
+  # Stored with another origin off the sensor, the same edges (the rays start at the camera).
+  a, shift = np.array([0.5, 0.1, -0.3]), np.eye(4)
+  shift[:3, 3] = a
+  again = scan_edges.edge_points(points - a, T @ shift, K, hw)
+  np.testing.assert_allclose(again[0] + a, edges[0], atol=1e-9)
+  np.testing.assert_allclose(again[2], edges[2], atol=1e-9)
 
 # -------------------------------------------------------------------- a rendered scene
 
@@ -364,7 +371,8 @@ def test_a_vehicle_frame_sweep_needs_three_views():
   the camera's centre fewer edge points lie on the road (z < 0.3 m; CAMERA_01: 58 % from the
   origin, 25 % from the camera), and one such frame is refused even where min_frames allows
   one: a CAMERA_05 trial of benchmarks/classical_kitti.py (seed 0, its fourth start, 1.69 deg
-  off) that every other rule accepts (to 1.09 deg)."""
+  off) that every other rule accepts (to 1.09 deg: an improvement the rule gives up, as it
+  gives up 8 others of that camera's 30 trials to refuse the 2 accepted worse)."""
   from drs_vpt_jax.data.sources import make_source
   root = os.path.join(require_realdata("tri_dgp"), "scene_01")
   sample = lambda camera: make_source({"kind": "dgp", "root": root, "camera": camera})[0]
@@ -382,6 +390,8 @@ def test_a_vehicle_frame_sweep_needs_three_views():
   assert np.any(result.edges[0].viewpoint)
   alone = check.check(result, [frame], check.CheckConfig(min_frames=1, off_sensor_min_frames=1))
   assert alone.status != "rejected", alone.reason
-  verdict = check.check(result, [frame], check.CheckConfig(min_frames=1))
-  assert verdict.status == "rejected" and "sensor's frame" in verdict.reason, verdict.reason
+  for rules in (check.CheckConfig(min_frames=1), check.CheckConfig()):
+    verdict = check.check(result, [frame], rules)
+    assert verdict.status == "rejected" and "off its sensor" in verdict.reason, verdict.reason
+    assert "--min-frames" not in verdict.reason  # lowering it would not help
   np.testing.assert_array_equal(verdict.T_cam_scan[0], frame.T_init)

@@ -288,17 +288,15 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
     return keep(f"the even and the odd frames disagree by {subsets['rot_deg']:.2f} deg, "
                 f"{subsets['trans_m']:.3f} m")
   off_sensor = any(np.any(e.viewpoint) for e, u in zip(result.edges, result.used) if u)
-  frames_needed = max(rules.min_frames, rules.off_sensor_min_frames if off_sensor else 1)
-  if len(views) < frames_needed:
-    repeats = f" ({len(frame_costs) - len(views)} repeat another's view)" if (
-        len(views) < len(frame_costs)) else ""
-    why = (f"the sweep is not in its sensor's frame (its contours were found from the camera's "
-           f"centre): calibrate {frames_needed} or more distinct frames of the rig together"
-           if frames_needed > rules.min_frames else
-           f"calibrate {rules.min_frames} or more frames of the rig together, or lower "
-           f"min_frames (register --min-frames)")
-    return keep(f"{len(views)} distinct frame(s){repeats} cannot vouch for the result (cost "
-                f"{c0:.4f} -> {c1:.4f}; T_levels holds it): {why}")
+  few = (f"{len(views)} distinct frame(s){_repeats(views, frame_costs)} cannot vouch for the "
+         f"result (cost {c0:.4f} -> {c1:.4f}; T_levels holds it)")
+  if off_sensor and len(views) < rules.off_sensor_min_frames:
+    return keep(f"{few}: the sweep seems stored off its sensor (seen from its origin its points "
+                f"hide each other), so its contours were found from the camera's centre, and "
+                f"that needs {rules.off_sensor_min_frames} or more distinct frames of the rig")
+  if len(views) < rules.min_frames:
+    return keep(f"{few}: calibrate {rules.min_frames} or more frames of the rig together, or "
+                f"lower min_frames (register --min-frames)")
   bias = np.degrees(np.arctan2(rules.held_translation_m, depth))
   if (kept[0] or kept[1]) and bias > rules.max_held_bias_deg:
     return keep(f"the translation is held at the start, and with the edges at a median depth of "
@@ -313,6 +311,12 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
                    c0, c1, sigma, weak, subsets, frame_costs)
   return Verdict("improved", f"improved: cost {c0:.4f} -> {c1:.4f}{caveat}", T, c0, c1, sigma,
                  weak, subsets, frame_costs)
+
+
+def _repeats(views: list[int], frame_costs: list) -> str:
+  """" (k repeat another's view)" where frames were not distinct, else ""."""
+  k = len(frame_costs) - len(views)
+  return f" ({k} repeat another's view)" if k else ""
 
 
 def _thumbnail(image: np.ndarray, factor: int = 8) -> np.ndarray:

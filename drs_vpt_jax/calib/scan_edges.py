@@ -66,39 +66,46 @@ def _range_gradient(rays: np.ndarray, raw: np.ndarray, rise: np.ndarray) -> np.n
   return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
 
-def hidden_pairs(points: np.ndarray, viewpoint: np.ndarray, max_angle_deg: float = 0.1,
-                 min_ratio: float = 1.2) -> int:
-  """Pairs of points (beyond 1 m) that one ray from `viewpoint` meets at ranges differing by
-  `min_ratio` or more (within `max_angle_deg`): from the sensor that took a scan there are few
-  (a return is the first surface along its ray), from elsewhere one point hides another."""
+def hidden_points(points: np.ndarray, viewpoint: np.ndarray, max_angle_deg: float = 0.1,
+                  min_ratio: float = 1.2, neighbours: int = 8) -> int:
+  """How many of points [N, 3] (beyond 1 m of viewpoint [3]) lie behind a nearer one: among
+  their `neighbours` nearest rays from `viewpoint` within `max_angle_deg`, one meets a point
+  `min_ratio` times nearer. From the sensor that took a single-return sweep there are few (a
+  return is the first surface along its ray); from elsewhere one point hides another. The
+  k-NN bounds the cost at N k, however narrow the cone the cloud fills."""
   offsets = points - viewpoint
   rng = np.linalg.norm(offsets, axis=1)
-  rays = offsets[rng > 1.0] / rng[rng > 1.0, None]
-  rng = rng[rng > 1.0]
-  pairs = spatial.cKDTree(rays).query_pairs(2 * np.sin(np.deg2rad(max_angle_deg) / 2),
-                                            output_type="ndarray")
-  near, far = np.sort(rng[pairs], axis=1).T if len(pairs) else (np.ones(0), np.ones(0))
-  return int(np.sum(far > min_ratio * near))
+  far = rng > 1.0
+  rays, rng = offsets[far] / rng[far, None], rng[far]
+  if len(rays) < 2:
+    return 0
+  k = min(neighbours + 1, len(rays))
+  _, idx = spatial.cKDTree(rays).query(rays, k, distance_upper_bound=2 * np.sin(
+      np.deg2rad(max_angle_deg) / 2))
+  idx = idx.reshape(len(rays), k)
+  nearest = np.where(idx < len(rays), rng[np.minimum(idx, len(rays) - 1)], np.inf).min(1)
+  return int(np.sum(rng > min_ratio * nearest))
 
 
 def viewpoint(points: np.ndarray, T_init: np.ndarray, config: ClassicalConfig = ClassicalConfig()
               ) -> np.ndarray:
   """[3] where the rays that find contours start: the scan's origin (the sensor, as most readers
-  give a sweep), or the camera's centre at T_init where from the origin `hidden_pairs` counts
-  `viewpoint_ratio` times as many. Then the sweep is stored in another frame than its
-  sensor's: DGP's LIDAR frame is the vehicle's, its origin near the ground, from where the road
-  hides itself and every road point looks like an occluding contour (the shared scene: 12,000
-  pairs from the origin, 1,300 from the camera). The camera sees the contours the image shows;
-  the sensor itself is not searched for: fewer points hide the higher the viewpoint (the road
-  is seen more steeply), so the count has no minimum at the sensor (a rendered street stored
-  1.73 m below its sensor: none hidden from 0.4 m above it, where 119 of the 440 contour points
-  remain)."""
-  camera = np.linalg.inv(T_init)[:3, 3]
+  give a sweep), or the camera's centre at T_init where from the origin `hidden_points` counts
+  `viewpoint_ratio` times as many (and more than 1 in 1,000 of up to 40,000 points sampled).
+  Then the sweep seems stored in another frame than its sensor's: DGP's LIDAR frame is the
+  vehicle's, its origin near the ground, from where the road hides itself and every road point
+  looks like an occluding contour (the shared scene: 1,850-1,990 of 20,000 points hidden from the
+  origin, 270-330 from its cameras; KITTI's 19-265 from the origin, 50-390 from the camera). The camera sees the contours
+  the image shows; the sensor itself is not searched for: fewer points hide the higher the
+  viewpoint (the road is seen more steeply), so the count has no minimum at the sensor (a
+  rendered street stored 1.73 m below its sensor: none hidden from 0.4 m above it, where 119
+  of the 440 contour points remain)."""
   if config.viewpoint_ratio <= 0:
     return np.zeros(3)
-  sample = points[::max(1, len(points) // 40000)]
-  from_camera = hidden_pairs(sample, camera)
-  if hidden_pairs(sample, np.zeros(3)) > config.viewpoint_ratio * max(from_camera, 1):
+  camera = np.linalg.inv(T_init)[:3, 3]
+  sample = points[::-(-len(points) // 40000)]
+  from_camera = max(hidden_points(sample, camera), 1e-3 * len(sample))
+  if hidden_points(sample, np.zeros(3)) > config.viewpoint_ratio * from_camera:
     return camera
   return np.zeros(3)
 
@@ -115,12 +122,13 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
   background ray next to it (a LiDAR samples it one beam spacing apart: 0.4 deg between
   KITTI's rows), so each edge point is moved `contour_shift` of the way toward that ray, at
   its own range: else the points sit inside the objects, and the image edges pull the pose by
-  up to a beam spacing.
+  up to a beam spacing. (Seen from the camera's centre, that ray may lie across the sensor's
+  shadow of the object, farther than a beam spacing: the shift was not re-tuned for it.)
   """
-  origin = viewpoint(points, T_init, config)
-  at_origin = np.eye(4)
-  at_origin[:3, 3] = origin
-  points, T_init = points - origin, T_init @ at_origin  # the same pose, rays from the origin
+  view = viewpoint(points, T_init, config)
+  shift = np.eye(4)
+  shift[:3, 3] = view
+  points, T_init = points - view, T_init @ shift  # the same poses, the viewpoint at 0
   rng = np.linalg.norm(points, axis=1)
   near, far = config.range_limits
   seen = np.flatnonzero(in_view(points, T_init, K, image_hw, config.view_margin)
@@ -140,4 +148,4 @@ def edge_points(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, image_hw:
   pixels = lambda x: project_scan(x, T_init, K, image_hw)[0]
   normal = pixels(step) - pixels(points[order])
   normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
-  return at_contour + origin, weight[order], normal, jump, origin
+  return at_contour + view, weight[order], normal, jump, view

@@ -42,7 +42,7 @@ class Frame(NamedTuple):
   """One image + sweep pair of the rig."""
   image: np.ndarray  # uint8 [H, W, 3] RGB
   K: np.ndarray  # [3, 3] at the image's resolution
-  points: np.ndarray  # [N, 3] scan frame (its origin the sensor, else `scan_edges.viewpoint`)
+  points: np.ndarray  # [N, 3] scan frame, ideally the sensor's (`scan_edges.viewpoint`)
   T_init: np.ndarray  # [4, 4] the guess of T_cam_scan
 
 
@@ -54,8 +54,8 @@ class FrameEdges(NamedTuple):
   points: np.ndarray  # [M, 3] edge points (scan frame), M <= max_points
   point_weights: np.ndarray  # [M]
   normals: np.ndarray  # [M, 2] their contours' normals in the image at T_init
-  discontinuity: np.ndarray  # [N] range jump (m) of every input point, 0 where none or unseen
-  viewpoint: np.ndarray  # [3] where the contour rays started (`scan_edges.viewpoint`)
+  discontinuity: np.ndarray  # [N] range jump (m) along rays from viewpoint, 0 where none or unseen
+  viewpoint: np.ndarray  # [3] where those rays started, 0 at the scan origin (`scan_edges`)
 
 
 class Calibration(NamedTuple):

@@ -13,14 +13,17 @@
 
 `root` is one scene folder (holding its scene_*.json) or a folder of them (DDAD's layout, each
 scene in its own folder; `scenes` picks some). Items: one per sample holding both the `lidar`
-and the `camera` datum; the target is the sample's calibration,
-T_cam_scan = inv(T_vehicle_cam) T_vehicle_lidar (equal, in the shared scene, to the datums'
-world poses composed: inv(T_world_cam) T_world_lidar), the scan in the LiDAR's own frame as
-stored. The world pose of a view is its image datum's pose. The files are read with json and
-NumPy as TRI's toolkit reads them (github.com/TRI-ML/dgp, read for the layout; not on the
-package registry, and it pulls protobuf schemas that a reader of three JSON files does not
-need). Only undistorted pinhole cameras (DDAD's) are read: a non-zero skew or distortion
-coefficient is refused, naming the camera.
+and the `camera` datum; the target is the sample's calibration, T_cam_scan = inv(T_vehicle_cam)
+T_vehicle_lidar (equal, in the shared scene, to the datums' world poses composed:
+inv(T_world_cam) T_world_lidar), the scan in the LiDAR's own frame as stored. That frame need
+not be the sensor's: the shared scene's LIDAR extrinsic is the identity, its sweeps in the
+vehicle frame (origin near the ground: seen from there a tenth of its points hide behind others,
+from its cameras' centres 1.4 m up 1.5 %), which the classical mode detects
+(calib/scan_edges.py, `viewpoint`). The world pose of a view is its image datum's pose. The
+files are read with json and NumPy as TRI's toolkit reads them (github.com/TRI-ML/dgp, read for
+the layout; not on the package registry, and it pulls protobuf schemas that a reader of three
+JSON files does not need). Only undistorted pinhole cameras (DDAD's) are read: a non-zero skew
+or distortion coefficient is refused, naming the camera.
 """
 
 from __future__ import annotations
