@@ -241,7 +241,9 @@ def parser() -> argparse.ArgumentParser:
                  "single-frame trials accepted a result worse than its start, 43-100 %% "
                  "refused; on rendered streets with walls 2-10 m away 1 of 240, 87-100 %% "
                  "refused. Three frames: 0 of 40 KITTI trials worse, none refused; "
-                 "benchmarks/RESULTS.md, 'Classical mode, the few-frame search')")
+                 "benchmarks/RESULTS.md, 'Classical mode, the few-frame search'). A sweep "
+                 "that seems stored off its sensor (tri_dgp's, in the vehicle frame) needs 3 "
+                 "distinct frames whatever this says: one such frame accepted 2 of 30 worse")
   p.add_argument("--start-translation-error", type=float, default=0.2, metavar="M",
                  help="classical mode: how far the start's translation may be off, metres "
                  "(0.2). Where the translation stays at the start, a result is refused if an "
