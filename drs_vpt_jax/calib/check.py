@@ -314,7 +314,7 @@ def check(result: Calibration, frames: Sequence[Frame], rules: CheckConfig = Che
 
 
 def _repeats(views: list[int], frame_costs: list) -> str:
-  """" (k repeat another's view)" where frames were not distinct, else ""."""
+  """The note ' (k repeat another's view)' where k of the frames were not distinct, else ''."""
   k = len(frame_costs) - len(views)
   return f" ({k} repeat another's view)" if k else ""
 
