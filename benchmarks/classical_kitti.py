@@ -47,55 +47,41 @@ def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
   return float(e["rot_deg"][0]), float(e["trans_m"][0])
 
 
-def kitti_frames(root: str) -> list[tuple]:
-  """[(name, image, K, points, T_true)] of a KITTI object folder."""
+def kitti_samples(root: str) -> list:
+  """The samples of a KITTI object folder."""
   from drs_vpt_jax.data.readers import kitti
   source = kitti.KittiObject(root)
-  return _frames([source[i] for i in range(len(source))])
+  return [source[i] for i in range(len(source))]
 
 
-def source_frames(args: argparse.Namespace) -> list[tuple]:
-  """The frames of `register.source_frames` (--source, --root, --option, --frames)."""
-  from drs_vpt_jax import register
-  return _frames(register.source_frames(args))
+def named(sample, name: str):
+  """The sample with view 0 named `name`."""
+  return sample.replace(frames=(name,) + tuple(sample.frames[1:]))
 
 
-def _frames(samples: list) -> list[tuple]:
+def folder_samples(folders: list[str]) -> list:
+  """kitti_samples of the ../shared/realdata folders; names prefixed by the folder if several."""
+  return [named(s, f"{folder}/{s.frames[0]}") if len(folders) > 1 else s for folder in folders
+          for s in kitti_samples(os.path.join(REALDATA, folder))]
+
+
+def synthetic_samples(n: int, first: int = 1) -> list:
+  """The demo's rendered streets, seeds first..first+n-1, named street_<seed>."""
+  from drs_vpt_jax.calib.demo import streets
+  return [named(s, f"street_{first + k}") for k, s in enumerate(streets(n, first))]
+
+
+def frames_of(samples: list) -> list[tuple]:
   """[(name, image, K, points, T_true)] of a reader's samples (view 0 each)."""
   return [(s.frames[0], s.images[0], s.intrinsics[0].astype(np.float64), s.points,
            s.T_cam0_scan.astype(np.float64)) for s in samples]
 
 
-def folder_frames(folders: list[str]) -> list[tuple]:
-  """kitti_frames of the ../shared/realdata folders; names prefixed by the folder if several."""
-  return [(f"{folder}/{name}" if len(folders) > 1 else name, *rest) for folder in folders
-          for name, *rest in kitti_frames(os.path.join(REALDATA, folder))]
-
-
-def stored_at(frames: list[tuple], origin: np.ndarray) -> list[tuple]:
-  """The frames with each sweep stored in a frame whose origin is `origin` of the sensor's (as
-  DGP stores its sweeps in the vehicle's frame): the same poses, points - origin."""
-  return [(name, image, K, points - origin, T @ translation(origin))
-          for name, image, K, points, T in frames]
-
-
-def translation(t: np.ndarray) -> np.ndarray:
-  """[4, 4] the translation by t [3]."""
-  T = np.eye(4)
-  T[:3, 3] = t
-  return T
-
-
-def synthetic_frames(n: int, first: int = 1) -> list[tuple]:
-  """[(name, image, K, points, T_true)] of the demo's rendered streets, seeds first..first+n-1."""
-  from drs_vpt_jax.calib.demo import streets
-  return [(f"street_{first + k}", *frame[1:]) for k, frame in enumerate(_frames(streets(n, first)))]
-
-
 def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config,
-           origin: np.ndarray = np.zeros(3)) -> dict:
-  """One calibration of the frames from their truths moved by D: errors (of T_cam_scan in the
-  sensor's frame, the sweeps stored at `origin` of it: `stored_at`), verdict, seconds."""
+           stored: np.ndarray = np.eye(4)) -> dict:
+  """One calibration of the frames from their truths moved by D: errors (of T_cam_scan @ stored:
+  in the sensor's frame, where the sweeps were stored by the move `stored`, points <- stored p,
+  `transforms.move_scan`), verdict, seconds."""
   from drs_vpt_jax.calib import check, solve
   inputs = [solve.Frame(image, K, points, D @ T) for _, image, K, points, T in frames]
   start = time.perf_counter()
@@ -103,9 +89,8 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config,
   seconds = time.perf_counter() - start
   verdict = check.check(result, inputs, rules)
   truth = [f[4] for f in frames]
-  back = translation(-origin)  # from the stored frame to the sensor's
-  mean = lambda poses: tuple(np.mean([pose_errors(T @ back, T_true @ back)[k] for T, T_true in
-                                      zip(poses, truth)]) for k in (0, 1))
+  mean = lambda poses: tuple(np.mean([pose_errors(T @ stored, T_true @ stored)[k]
+                                      for T, T_true in zip(poses, truth)]) for k in (0, 1))
   (r0, t0), (r1, t1), (r2, t2) = (mean([f.T_init for f in inputs]), mean(result.T_cam_scan),
                                   mean(verdict.T_cam_scan))
   first = timer.setdefault(len(frames), seconds)
@@ -118,21 +103,21 @@ def _trial(frames: list[tuple], D: np.ndarray, timer: dict, rules, config,
 
 
 def run(frames: list[tuple], modes: list[str], trials: int, seed: int, rules, config,
-        start: tuple = ((1.0, 2.0), (0.1, 0.2)), origin: np.ndarray = np.zeros(3)) -> dict:
+        start: tuple = ((1.0, 2.0), (0.1, 0.2)), stored: np.ndarray = np.eye(4)) -> dict:
   from drs_vpt_jax.calib import starts
   out, timer = {"config": repr(config)}, {}
   if "single" in modes:
     rows = []
     for f, frame in enumerate(frames):
       rng = np.random.default_rng(seed + 1000 * f)
-      rows += [_trial([frame], starts.perturbation(rng, *start), timer, rules, config, origin)
+      rows += [_trial([frame], starts.perturbation(rng, *start), timer, rules, config, stored)
                for _ in range(trials)]
     out["single"] = {"summary": summarize(rows), "trials": rows,
                      "per_frame": {fr[0]: summarize([r for r in rows if r["frames"] == [fr[0]]])
                                    for fr in frames}}
   if "multi" in modes:
     rng = np.random.default_rng(seed + 7)
-    rows = [_trial(frames, starts.perturbation(rng, *start), timer, rules, config, origin)
+    rows = [_trial(frames, starts.perturbation(rng, *start), timer, rules, config, stored)
             for _ in range(trials)]
     out["multi"] = {"summary": summarize(rows), "trials": rows}
   out["first_call_s_with_compile"] = {str(k): v for k, v in timer.items()}
@@ -223,11 +208,16 @@ def main():
     parser.error("give one of --folder, --source or --synthetic")
   if args.root and not args.source:
     parser.error("--root needs --source (e.g. --source kitti_object --root DIR)")
-  frames = (synthetic_frames(args.synthetic, args.first_seed) if args.synthetic else
-            source_frames(args) if args.source else
-            folder_frames(args.folder or ["kitti_object"]))
-  origin = np.array([float(v) for v in (args.store_origin or "0,0,0").split(",")])
-  frames = stored_at(frames, origin)
+  from drs_vpt_jax import register
+  from drs_vpt_jax.data import transforms
+  samples = (synthetic_samples(args.synthetic, args.first_seed) if args.synthetic else
+             register.source_frames(args) if args.source else
+             folder_samples(args.folder or ["kitti_object"]))
+  stored = np.eye(4)  # points <- stored p: the sweep's origin moved to --store-origin
+  if args.store_origin:
+    stored[:3, 3] = [-float(v) for v in args.store_origin.split(",")]
+    samples = [transforms.move_scan(s, stored) for s in samples]
+  frames = frames_of(samples)
   out = {"benchmark": "classical_kitti", "date": time.strftime("%Y-%m-%d"),
          "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
          "frames": [f[0] for f in frames]}
@@ -237,7 +227,7 @@ def main():
   rules = settings(CheckConfig, [f"min_frames={args.min_frames}"] + args.rule, parser)
   out["rules"] = repr(rules)
   out.update(run(frames, modes, args.trials, args.seed, rules, config, ((d0, d1), (m0, m1)),
-                 origin))
+                 stored))
   print(json.dumps(out, indent=1))
 
 

@@ -94,18 +94,19 @@ def viewpoint(points: np.ndarray, T_init: np.ndarray, config: ClassicalConfig = 
   `viewpoint_ratio` times as many (and more than 1 in 1,000 of up to 40,000 points sampled).
   Then the sweep seems stored in another frame than its sensor's: DGP's LIDAR frame is the
   vehicle's, its origin near the ground, from where the road hides itself and every road point
-  looks like an occluding contour (the shared scene: 1,850-1,990 of 20,000 points hidden from the
-  origin, 270-330 from its cameras; KITTI's 19-265 from the origin, 50-390 from the camera). The camera sees the contours
-  the image shows; the sensor itself is not searched for: fewer points hide the higher the
-  viewpoint (the road is seen more steeply), so the count has no minimum at the sensor (a
-  rendered street stored 1.73 m below its sensor: none hidden from 0.4 m above it, where 119
-  of the 440 contour points remain)."""
-  if config.viewpoint_ratio <= 0:
+  looks like an occluding contour (the shared scene: 1,850-1,990 of 20,000 points hidden from
+  the origin, 270-330 from its cameras; KITTI's 19-265 from the origin, 50-390 from the
+  camera). The camera sees the contours the image shows; the sensor itself is not searched
+  for: fewer points hide the higher the viewpoint (the road is seen more steeply), so the
+  count has no minimum at the sensor (a rendered street stored 1.73 m below its sensor: none
+  hidden from 0.4 m above it, where 119 of the 440 contour points remain)."""
+  sample = points[::-(-len(points) // 40000)]
+  floor = config.viewpoint_ratio * 1e-3 * len(sample)
+  from_origin = hidden_points(sample, np.zeros(3)) if config.viewpoint_ratio > 0 else 0
+  if from_origin <= floor:  # as from a sensor: the camera's count cannot be low enough
     return np.zeros(3)
   camera = np.linalg.inv(T_init)[:3, 3]
-  sample = points[::-(-len(points) // 40000)]
-  from_camera = max(hidden_points(sample, camera), 1e-3 * len(sample))
-  if hidden_points(sample, np.zeros(3)) > config.viewpoint_ratio * from_camera:
+  if from_origin > config.viewpoint_ratio * hidden_points(sample, camera):
     return camera
   return np.zeros(3)
 
